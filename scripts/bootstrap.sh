@@ -48,3 +48,17 @@ if [ ! -f "$stamp" ] || [ "$(cat "$stamp")" != "$want" ]; then
   "$PY" -m pip install -q -e ".[dev]"
   echo "$want" > "$stamp"
 fi
+
+# nnU-Net v2 for the learned-segmenter slot, without timm/torchvision (see the file's header)
+nn_req=scripts/requirements-nnunet.txt
+nn_stamp="$VENV/.intus-nnunet-installed"
+nn_want=$(cat "$nn_req" | sha256sum | cut -d' ' -f1)
+if [ ! -f "$nn_stamp" ] || [ "$(cat "$nn_stamp")" != "$nn_want" ]; then
+  echo "bootstrap: installing nnU-Net v2 (no timm/torchvision, torch kept)"
+  torch_version=$("$PY" -c "import torch; print(torch.__version__.split('+')[0])")
+  constraint="$VENV/.torch-constraint.txt"
+  echo "torch==$torch_version" > "$constraint"
+  "$PY" -m pip install -q -c "$constraint" -r "$nn_req"
+  "$PY" -m pip install -q --no-deps $(sed -n 's/^# --no-deps: //p' "$nn_req")
+  echo "$nn_want" > "$nn_stamp"
+fi

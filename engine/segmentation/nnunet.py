@@ -152,6 +152,16 @@ def _import_predictor():
     return nnUNetPredictor
 
 
+def _missing_package(e: BaseException) -> str | None:
+    """The top-level package a failed import lacked: an ``ImportError`` itself, or one that
+    ``pydoc.locate`` (how nnU-Net finds network classes) wrapped in ``ErrorDuringImport``."""
+    inner = getattr(e, "value", None) if type(e).__name__ == "ErrorDuringImport" else e
+    if isinstance(inner, ImportError):
+        name = inner.name or str(inner)
+        return name.split(".")[0]
+    return None
+
+
 def _ras_reorient(image: Image):
     """(array in RAS voxel order [z,y,x], spacing zyx, inverse function) for NibabelIOWithReorient."""
     import nibabel as nib
@@ -214,6 +224,11 @@ def predict_nnunet(image: Image, model_folder: str | Path, *, folds: list[str] |
             str(model.folder), use_folds=tuple(int(f) if f.isdigit() else f for f in use),
             checkpoint_name=model.checkpoint)
     except Exception as e:  # nnU-Net raises plain exceptions of many kinds
+        missing = _missing_package(e)
+        if missing:  # e.g. timm, for the transformer architectures (Primus, EVA)
+            raise ModelError(f"{model.folder}: this model's network needs the Python package {missing!r}, "
+                             "which is not installed (Intus installs nnU-Net without timm/torchvision; "
+                             "install it with a constraint pinning the installed torch)") from e
         raise ModelError(f"{model.folder}: the nnU-Net model could not be loaded: {e}") from e
     cancel.raise_if_cancelled()
     if model.reader == "NibabelIOWithReorient":

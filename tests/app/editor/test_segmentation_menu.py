@@ -6,7 +6,49 @@ import numpy as np
 import pytest
 
 from app.editor.segment_menu import segmentation_actions
+from engine.geometry import Geometry
+from engine.image import Image
 from engine.segmentation import segment
+from engine.study import Study
+
+
+def _tiny_nnunet():
+    """tests/engine/segmentation/nnunet_tiny.py, loaded by path (test folders are separate packages)."""
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[2] / "engine" / "segmentation" / "nnunet_tiny.py"
+    spec = importlib.util.spec_from_file_location("intus_test_nnunet_tiny", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_nnunet_model_folder_chosen_in_the_menu_runs_as_a_job(window, qtbot, tmp_path, monkeypatch):
+    tiny = _tiny_nnunet()
+    model = tiny.write_model(tmp_path / "Dataset990_Tiny" / "nnUNetTrainer__nnUNetPlans__3d_fullres")
+    k, j, i = np.meshgrid(*(np.arange(n) for n in tiny.SHAPE), indexing="ij")
+    a = (1.5 + 0.4 * np.sin(i / 3.0) * np.cos(j / 5.0) + 0.02 * k).astype(np.float32)
+    st = Study(name="tiny")
+    st.images.append(Image(a, Geometry(origin=(0.0, 0.0, 0.0), spacing=tiny.SPACING_IJK), name="MRI", modality="MR"))
+    win = window
+    win.set_study(st)
+    asked = []
+    monkeypatch.setattr(win, "ask_model_folder", lambda: asked.append(1) or str(model))
+    acts = segmentation_actions(win)
+    assert acts["nnunet"].isEnabled() and acts["nnunet"].text().endswith("…")
+    n = len(win.doc.layers)
+    acts["nnunet"].trigger()
+    qtbot.waitUntil(lambda: len(win.doc.layers) == n + 1, timeout=60000)
+    assert asked == [1]
+    layer = win.doc.layers[-1]
+    assert layer.kind == "labels"
+    assert [lab.name for lab in layer.labelmap.table] == ["SAT", "liver"]
+    expected, sure = tiny.expected_labels(a)
+    inner = np.zeros(a.shape, bool)
+    inner[1:-1, 1:-1, 1:-1] = True
+    np.testing.assert_array_equal(layer.array[sure & inner], expected[sure & inner])
+    assert "method: nnunet" in win.layer_panel.items[layer.uid].toolTip(0)
 
 
 def test_dxa_masks_run_as_a_job_and_become_a_label_layer_with_provenance(window, dxa_study, qtbot):

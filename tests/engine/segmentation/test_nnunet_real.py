@@ -1,9 +1,10 @@
 """The nnU-Net slot against the real ``nnunetv2`` package.
 
-nnunetv2 is an optional extra (``intus[nnunet]``), not a dev dependency: through timm it
-asks for torchvision, which on this machine type would replace the CPU torch. This test
-runs where nnunetv2 is installed (with ``pip install nnunetv2 -c`` a constraint pinning
-the installed torch) and is skipped elsewhere, CI included.
+``scripts/bootstrap.sh`` installs nnunetv2 for ``make test`` without timm and torchvision
+(``scripts/requirements-nnunet.txt``: torchvision's PyPI build would replace the CPU torch),
+so this test runs everywhere ``make test`` does and fails, not skips, where nnunetv2 is
+missing. It also checks that the U-Net path never imports timm or torchvision, and that a
+model whose network needs timm (Primus) fails with a clear error when timm is absent.
 
 A genuine nnU-Net v2 model folder is built in ``tmp_path``: ``dataset.json``, a 3d_fullres
 ``plans.json`` (2-stage PlainConvUNet, no norm, no nonlinearity) and a checkpoint whose
@@ -14,6 +15,7 @@ array and spacing in its order (the plans use a non-trivial ``transpose_forward`
 image's own spacing, so a wrong spacing would resample and blur the boundaries).
 """
 import json
+import sys
 
 import numpy as np
 import torch
@@ -26,88 +28,9 @@ from engine.segmentation.nnunet import nnunet_job
 
 import pytest
 
-pytest.importorskip("nnunetv2", reason="optional extra intus[nnunet] not installed")
-from nnunetv2.training.nnUNetTrainer.nnUNetTrainer import nnUNetTrainer
-from nnunetv2.utilities.plans_handling.plans_handler import PlansManager
+from engine.errors import ModelError
 
-SPACING_IJK = (2.0, 0.8, 0.8)  # mm; the coarse axis is i (x), so nnU-Net transposes it first
-SHAPE = (16, 24, 20)  # (nz, ny, nx)
-DATASET = {"channel_names": {"0": "MRI"}, "labels": {"background": 0, "SAT": 1, "liver": 2},
-           "numTraining": 1, "file_ending": ".nii.gz", "name": "Dataset990_Tiny"}
-
-
-def plans() -> dict:
-    zyx = list(SPACING_IJK[::-1])
-    forward = [int(np.argmax(zyx))] + [a for a in range(3) if a != int(np.argmax(zyx))]
-    backward = [forward.index(a) for a in range(3)]
-    shape_t = [SHAPE[a] for a in forward]
-    config = {
-        "data_identifier": "nnUNetPlans_3d_fullres", "preprocessor_name": "DefaultPreprocessor",
-        "batch_size": 2, "patch_size": [8, 16, 16], "median_image_size_in_voxels": shape_t,
-        "spacing": [zyx[a] for a in forward],
-        "normalization_schemes": ["ZScoreNormalization"], "use_mask_for_norm": [False],
-        "resampling_fn_data": "resample_data_or_seg_to_shape",
-        "resampling_fn_seg": "resample_data_or_seg_to_shape",
-        "resampling_fn_data_kwargs": {"is_seg": False, "order": 3, "order_z": 0, "force_separate_z": None},
-        "resampling_fn_seg_kwargs": {"is_seg": True, "order": 1, "order_z": 0, "force_separate_z": None},
-        "resampling_fn_probabilities": "resample_data_or_seg_to_shape",
-        "resampling_fn_probabilities_kwargs": {"is_seg": False, "order": 1, "order_z": 0,
-                                               "force_separate_z": None},
-        "batch_dice": False,
-        "architecture": {
-            "network_class_name": "dynamic_network_architectures.architectures.unet.PlainConvUNet",
-            "arch_kwargs": {"n_stages": 2, "features_per_stage": [4, 8],
-                            "conv_op": "torch.nn.modules.conv.Conv3d",
-                            "kernel_sizes": [[3, 3, 3], [3, 3, 3]], "strides": [[1, 1, 1], [2, 2, 2]],
-                            "n_conv_per_stage": [1, 1], "n_conv_per_stage_decoder": [1],
-                            "conv_bias": True, "norm_op": None, "norm_op_kwargs": None,
-                            "dropout_op": None, "dropout_op_kwargs": None,
-                            "nonlin": None, "nonlin_kwargs": None},
-            "_kw_requires_import": ["conv_op", "norm_op", "dropout_op", "nonlin"],
-        },
-    }
-    return {"dataset_name": DATASET["name"], "plans_name": "nnUNetPlans",
-            "original_median_spacing_after_transp": config["spacing"],
-            "original_median_shape_after_transp": shape_t, "image_reader_writer": "SimpleITKIO",
-            "transpose_forward": forward, "transpose_backward": backward,
-            "configurations": {"3d_fullres": config}, "experiment_planner_used": "ExperimentPlanner",
-            "label_manager": "LabelManager",
-            "foreground_intensity_properties_per_channel": {
-                "0": {"max": 2.0, "mean": 1.5, "median": 1.5, "min": 1.0, "percentile_00_5": 1.0,
-                      "percentile_99_5": 2.0, "std": 0.3}}}
-
-
-def write_model(folder):
-    """A trained-model folder of one fold whose network computes logits (0.5, z, -z)."""
-    folder.mkdir(parents=True)
-    p = plans()
-    (folder / "dataset.json").write_text(json.dumps(DATASET))
-    (folder / "plans.json").write_text(json.dumps(p))
-    pm = PlansManager(p)
-    cm = pm.get_configuration("3d_fullres")
-    n_out = pm.get_label_manager(DATASET).num_segmentation_heads
-    net = nnUNetTrainer.build_network_architecture(pm, cm, 1, n_out, enable_deep_supervision=False)
-    sd = {k: torch.zeros_like(v) for k, v in net.state_dict().items()}
-    centre = (1, 1, 1)
-    for prefix in ("", "decoder."):  # the decoder holds the encoder too
-        sd[f"{prefix}encoder.stages.0.0.convs.0.conv.weight"][(0, 0) + centre] = 1.0  # pass z on
-        sd[f"{prefix}encoder.stages.0.0.convs.0.all_modules.0.weight"][(0, 0) + centre] = 1.0
-    f0 = p["configurations"]["3d_fullres"]["architecture"]["arch_kwargs"]["features_per_stage"][0]
-    for name in ("conv", "all_modules.0"):  # decoder input = cat(upsampled, skip): skip channel 0
-        sd[f"decoder.stages.0.convs.0.{name}.weight"][(0, f0) + centre] = 1.0
-    seg_w, seg_b = sd["decoder.seg_layers.0.weight"], sd["decoder.seg_layers.0.bias"]
-    seg_w[1, 0] = 1.0
-    seg_w[2, 0] = -1.0
-    seg_b[0] = 0.5
-    net.load_state_dict(sd)  # checks every key and shape against nnU-Net's own network
-    (folder / "fold_0").mkdir()
-    torch.save({"network_weights": net.state_dict(), "trainer_name": "nnUNetTrainer",
-                "init_args": {"plans": p, "configuration": "3d_fullres", "fold": 0,
-                              "dataset_json": DATASET},
-                "inference_allowed_mirroring_axes": (0, 1, 2)},
-               folder / "fold_0" / "checkpoint_final.pth")
-    return folder
-
+from .nnunet_tiny import DATASET, PRIMUS, SHAPE, SPACING_IJK, expected_labels, plans, write_model
 
 @pytest.fixture
 def one_torch_thread():
@@ -131,10 +54,7 @@ def test_real_nnunet_model_segments_on_the_image_grid(tmp_path, one_torch_thread
     assert lm.array.shape == img.shape and lm.geometry.isclose(geo)
     assert [(lab.value, lab.name) for lab in lm.table] == [(1, "SAT"), (2, "liver")]
 
-    x = a.astype(np.float64)
-    z = (x - x.mean()) / max(x.std(), 1e-8)  # nnU-Net's ZScoreNormalization
-    expected = np.where(z > 0.5, 1, np.where(z < -0.5, 2, 0))
-    sure = np.abs(np.abs(z) - 0.5) > 1e-3  # away from the decision boundaries
+    expected, sure = expected_labels(a)
     # nnU-Net accumulates Gaussian-weighted tiles in float16: on the image's outer faces every
     # tile's weight underflows, the logits shrink towards 0 and the 0.5 background bias may win
     # there. Inside, the map is exact; on the faces only a few voxels differ, towards background.
@@ -150,3 +70,22 @@ def test_real_nnunet_model_segments_on_the_image_grid(tmp_path, one_torch_thread
     job_lm = nnunet_job(img, model, folds=["0"], device="cpu", use_mirroring=False).run()
     assert np.array_equal(job_lm.array[sure & inner], expected[sure & inner])
     assert job_lm.geometry.isclose(geo) and job_lm.provenance is not None
+    assert "timm" not in sys.modules and "torchvision" not in sys.modules
+
+
+def test_model_needing_timm_fails_clearly_without_it(tmp_path, monkeypatch):
+    folder = tmp_path / "Dataset991_Primus" / "nnUNetTrainer__nnUNetPlans__3d_fullres"
+    (folder / "fold_0").mkdir(parents=True)
+    (folder / "dataset.json").write_text(json.dumps(DATASET))
+    (folder / "plans.json").write_text(json.dumps(plans(PRIMUS)))
+    torch.save({"network_weights": {}, "trainer_name": "nnUNetTrainer",
+                "init_args": {"plans": plans(PRIMUS), "configuration": "3d_fullres", "fold": 0,
+                              "dataset_json": DATASET},
+                "inference_allowed_mirroring_axes": (0, 1, 2)}, folder / "fold_0" / "checkpoint_final.pth")
+    for name in [m for m in sys.modules if m.startswith("dynamic_network_architectures.architectures.primus")]:
+        monkeypatch.delitem(sys.modules, name)
+    monkeypatch.setitem(sys.modules, "timm", None)  # import timm raises ImportError, installed or not
+    img = Image(np.ones(SHAPE, np.float32), Geometry(spacing=SPACING_IJK), "tiny")
+    with pytest.raises(ModelError, match="needs the Python package 'timm'") as err:
+        segment(img, "nnunet", model_folder=folder, device="cpu")
+    assert str(folder) in str(err.value)
