@@ -24,6 +24,8 @@ from .layers import ImageLayer, Layer, layers_from_result
 from .panels.layer_panel import LayerPanel
 from .panels.log_panel import LogPanel
 from .panels.stats_panel import StatsPanel
+from .skel_model import PREDICTOR as SKEL_PREDICTOR
+from .skel_model import SkelModelChoice
 from .views.dxa_view import DXA_MODE_TITLES, DXA_MODES, DxaView
 from .views.slice_view import SliceView
 from .views.volume_view import VolumeView
@@ -245,6 +247,10 @@ class MainWindow(QMainWindow):
         self.act_volume.toggled.connect(self.view3d.set_volume_rendering)
         self.act_slices3d = QAction("&Slices in 3-D", self, checkable=True, checked=True)
         self.act_slices3d.toggled.connect(self.view3d.set_show_slices)
+        # Predictors > SKEL model file… / Use Intus skeleton: the published SKEL pickle setting
+        self.skel_model = SkelModelChoice(self)
+        self.act_skel_model = self.skel_model.act_choose
+        self.act_skel_intus = self.skel_model.act_intus
 
     def _build_menus_and_toolbar(self) -> None:
         mb = self.menuBar()
@@ -504,8 +510,9 @@ class MainWindow(QMainWindow):
             a.setData(name)
             missing = [k for k in pred.inputs if k not in inputs]
             a.setEnabled(not missing)
-            a.setToolTip(f"needs {', '.join(missing)}" if missing else
-                         f"{name}: {', '.join(pred.inputs)} -> {', '.join(pred.outputs)}")
+            tip = f"needs {', '.join(missing)}" if missing else \
+                f"{name}: {', '.join(pred.inputs)} -> {', '.join(pred.outputs)}"
+            a.setToolTip(tip + (f" ({self.skel_model.describe()})" if name == SKEL_PREDICTOR else ""))
             a.triggered.connect(lambda _c=False, n=name: self.run_predictor(n))
         for name, err in getattr(reg, "errors", {}).items():
             a = m.addAction(f"{name} (failed to load)")
@@ -513,6 +520,11 @@ class MainWindow(QMainWindow):
             a.setToolTip(err)
         if m.isEmpty():
             m.addAction("(no predictors installed)").setEnabled(False)
+        if SKEL_PREDICTOR in reg.names():  # which skeleton the skel predictor runs
+            self.skel_model.sync()
+            m.addSeparator()
+            m.addAction(self.act_skel_model)
+            m.addAction(self.act_skel_intus)
 
     def predictor_actions(self) -> dict[str, QAction]:
         self.fill_predictors_menu()
@@ -520,10 +532,13 @@ class MainWindow(QMainWindow):
 
     def run_predictor(self, name: str) -> JobHandle | None:
         """Run predictor ``name`` on the open study as a job; its meshes / label maps /
-        images become layers."""
-        try:
-            job = self.registry.job(name, available_inputs(self.doc.study))
+        images become layers. ``skel`` runs the published SKEL file set in Predictors > SKEL
+        model file… (:mod:`app.skel_model`) when there is one."""
+        try:  # the skel predictor also gets the published SKEL file of the settings, if any
+            inputs = {**available_inputs(self.doc.study), **self.skel_model.inputs_for(name)}
+            job = self.registry.job(name, inputs)
         except IntusError as e:
+            self.statusBar().showMessage(f"Cannot run {name}: {e}", 10000)
             self.report_error(f"Cannot run {name}", e)
             return None
         doc = self.doc

@@ -1,0 +1,219 @@
+"""Predictors > SKEL model file…: choosing, checking, clearing the published SKEL pickle, and
+the skel predictor run from the app with it (a stand-in pickle of the real structure)."""
+from __future__ import annotations
+
+import pickle
+from pathlib import Path
+
+import numpy as np
+import pytest
+import scipy.sparse as sp
+
+from engine.predictors import Registry
+from engine.skeleton.bsm import BSM_BONES
+from engine.study import Study
+from plugins.skel import SkelPredictor
+
+PARENTS = [-1, 0, 1, 2, 3, 4, 0, 6, 7, 8, 9, 0, 11, 12, 12, 14, 15, 16, 17, 12, 19, 20, 21, 22]
+# joint positions, OpenSim frame (m): +X anterior, +Y up, +Z right
+JOINTS = np.array([
+    [0, 0.95, 0], [0, 0.88, 0.08], [0, 0.50, 0.09], [0, 0.10, 0.09], [-0.02, 0.05, 0.09], [0.15, 0.02, 0.09],
+    [0, 0.88, -0.08], [0, 0.50, -0.09], [0, 0.10, -0.09], [-0.02, 0.05, -0.09], [0.15, 0.02, -0.09],
+    [0, 1.05, 0], [0, 1.20, 0], [0, 1.55, 0],
+    [-0.05, 1.40, 0.15], [0, 1.42, 0.20], [0, 1.12, 0.22], [0.01, 1.10, 0.23], [0, 0.85, 0.24],
+    [-0.05, 1.40, -0.15], [0, 1.42, -0.20], [0, 1.12, -0.22], [0.01, 1.10, -0.23], [0, 0.85, -0.24],
+])
+TET = np.array([[0.01, 0, 0], [0, 0.01, 0], [0, 0, 0.01], [-0.01, -0.01, -0.01]])
+TET_F = np.array([[0, 1, 2], [0, 1, 3], [0, 2, 3], [1, 2, 3]])
+
+
+def write_skel_pickle(path: Path, seed: int = 0, drop=()) -> Path:
+    """A stand-in for skel_male.pkl: SKEL's keys and array layouts (scipy sparse weights and
+    regressors), a small tetrahedron of skin and a larger one of bone per joint."""
+    rng = np.random.default_rng(seed)
+    n = len(PARENTS)
+    skin_v = (JOINTS[:, None] + TET[None]).reshape(-1, 3)
+    owner = np.repeat(np.arange(n), 4)
+    faces = (TET_F[None] + 4 * np.arange(n)[:, None, None]).reshape(-1, 3)
+    onehot = sp.csc_matrix((np.ones(4 * n), (np.arange(4 * n), owner)), shape=(4 * n, n))
+    regressor = sp.csr_matrix((np.full(4 * n, 0.25), (owner, np.arange(4 * n))), shape=(n, 4 * n))
+    bone_v = (JOINTS[:, None] + 4 * TET[None]).reshape(-1, 3)
+    rel = JOINTS - JOINTS[np.maximum(PARENTS, 0)]
+    rel[0] = JOINTS[0]
+    apose = np.tile(np.eye(4), (n, 1, 1))
+    apose[:, :3, 3] = rel
+    data = {
+        "skin_template_v": skin_v, "skin_template_f": faces.astype(np.uint32),
+        "shapedirs": rng.normal(0, 0.01, (4 * n, 3, 16)), "posedirs": rng.normal(0, 0.01, (4 * n, 3, 207)),
+        "skin_weights": onehot, "J_regressor_osim": regressor, "J_regressor": regressor,
+        "osim_kintree_table": np.array([PARENTS, list(range(n))], np.int64),
+        "skel_template_v": bone_v, "skel_template_f": faces.astype(np.uint32),
+        "skel_weights": onehot, "skel_weights_rigid": onehot,
+        "apose_rel_transfo": apose, "per_joint_rot": np.tile(np.eye(3), (n, 1, 1)), "bone_names": list(BSM_BONES),
+    }
+    for k in drop:
+        del data[k]
+    with open(path, "wb") as f:
+        pickle.dump(data, f)
+    return path
+
+
+class SpySkel(SkelPredictor):
+    """The real skel predictor, recording its inputs; the Intus (Anny) path is not run."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.seen: list[dict] = []
+
+    def predict(self, inputs, progress, cancel):
+        self.seen.append(dict(inputs))
+        if "skel_model" in inputs:
+            return super().predict(inputs, progress, cancel)
+        return {"bone_meshes": [], "model_file": None}
+
+
+def fitted_study() -> Study:
+    """No images, a fitted body (all the skel predictor asks for)."""
+    return Study(name="fitted", provenance={"fitted_body": {"model": "anny", "shape": {"height": 0.5}}})
+
+
+@pytest.fixture
+def skel_window(window):
+    window._registry = Registry(predictors={"skel": SpySkel()})
+    window.set_study(fitted_study())
+    return window
+
+
+@pytest.fixture
+def dialog(monkeypatch):
+    """QFileDialog.getOpenFileName answering the paths put in ``answers``; the calls are kept."""
+    from PySide6.QtWidgets import QFileDialog
+
+    state = {"answers": [], "calls": []}
+
+    def fake(parent, caption, start, filters, *a, **k):
+        state["calls"].append((caption, start, filters))
+        return (str(state["answers"].pop(0)) if state["answers"] else "", "")
+
+    monkeypatch.setattr(QFileDialog, "getOpenFileName", fake)
+    return state
+
+
+def choose(window, qtbot, dialog, path):
+    dialog["answers"].append(path)
+    n = len(window.runner.history)
+    window.act_skel_model.trigger()
+    qtbot.waitUntil(lambda: len(window.runner.history) > n and not window.runner.busy, timeout=10000)
+    qtbot.wait(1)
+
+
+def test_the_menu_shows_the_choice_and_a_valid_file_is_stored(skel_window, qtbot, dialog, tmp_path):
+    w = skel_window
+    w.fill_predictors_menu()
+    acts = w.predictors_menu.actions()
+    assert w.act_skel_model in acts and w.act_skel_intus in acts
+    assert w.act_skel_intus.isChecked() and not w.act_skel_model.isChecked()
+    assert "Intus BSM" in w.predictor_actions()["skel"].toolTip()
+    good = write_skel_pickle(tmp_path / "skel_male.pkl")
+    choose(w, qtbot, dialog, good)
+    assert "*.pkl" in dialog["calls"][-1][2]
+    assert w.settings.value("predictors/skel_model") == str(good)
+    assert w.skel_model.path() == good
+    assert w.act_skel_model.isChecked() and not w.act_skel_intus.isChecked()
+    assert "skel_male.pkl" in w.act_skel_model.text() and str(good) in w.act_skel_model.statusTip()
+    assert "published SKEL skel_male.pkl" in w.predictor_actions()["skel"].toolTip()
+    assert not [n for n in w.notifications if n[0] == "error"]
+    # cancelling the dialog changes nothing
+    w.act_skel_model.trigger()
+    assert w.skel_model.path() == good and w.act_skel_model.isChecked()
+
+
+def test_a_bad_file_shows_an_error_naming_it_and_keeps_the_previous_choice(skel_window, qtbot, dialog, tmp_path):
+    w = skel_window
+    good = write_skel_pickle(tmp_path / "skel_male.pkl")
+    choose(w, qtbot, dialog, good)
+    wrong = write_skel_pickle(tmp_path / "skel_female.pkl", drop=("skel_weights_rigid",))
+    junk = tmp_path / "junk.pkl"
+    junk.write_bytes(b"not a pickle")
+    for bad, words in ((wrong, "skel_weights_rigid"), (junk, "cannot read"), (tmp_path / "gone.pkl", "not found")):
+        w.notifications.clear()
+        choose(w, qtbot, dialog, bad)
+        level, title, message = w.notifications[-1]
+        assert level == "error" and str(bad) in message and words in message, message
+        assert any(b.isVisible() and str(bad) in b.text() for b in w._boxes)  # a non-modal box
+        assert w.settings.value("predictors/skel_model") == str(good)
+        assert w.act_skel_model.isChecked() and "skel_male.pkl" in w.act_skel_model.text()
+    # no previous choice: it stays the Intus skeleton
+    w.skel_model.clear()
+    choose(w, qtbot, dialog, junk)
+    assert w.skel_model.path() is None and w.act_skel_intus.isChecked() and not w.act_skel_model.isChecked()
+
+
+def test_running_skel_passes_the_file_draws_bones_and_clearing_restores_intus(skel_window, qtbot, dialog,
+                                                                              tmp_path, ui):
+    import body_models  # noqa: F401  (dev extra: fails, does not skip, where it is missing)
+
+    w = skel_window
+    spy = w.registry.get("skel")
+    good = write_skel_pickle(tmp_path / "skel_male.pkl")
+    choose(w, qtbot, dialog, good)
+    before = ui.grab(w.view3d).astype(int)
+    bright_before = before[..., 0] > 110  # (the orientation marker)
+    n_layers = len(w.doc.layers)
+    handle = w.run_predictor("skel")
+    qtbot.waitUntil(lambda: handle.done, timeout=30000)
+    assert handle.state == "finished", w.notifications
+    assert spy.seen[-1]["skel_model"] == str(good) and "fitted_body" in spy.seen[-1]
+    result, pairs = handle.result
+    assert result["model_file"] == str(good)
+    qtbot.waitUntil(lambda: len(w.doc.layers) > n_layers, timeout=5000)
+    names = [layer.name for layer in w.doc.layers]
+    assert {"pelvis", "femur_r", "humerus_l"} <= set(names)
+    w.doc.layers.by_name("skel skin").visible = False  # only the bones now
+    w.view3d.reset_camera()
+    px = ui.grab(w.view3d).astype(int)
+    bone = (px[..., 0] > 110) & (px[..., 0] >= px[..., 2]) & ~bright_before  # ivory, not the blue-grey background
+    assert bone.mean() > 0.004, bone.mean()
+    # clearing: the Intus skeleton again, no skel_model input
+    w.fill_predictors_menu()
+    w.act_skel_intus.trigger()
+    assert w.settings.value("predictors/skel_model") is None and w.skel_model.path() is None
+    assert w.act_skel_intus.isChecked() and not w.act_skel_model.isChecked()
+    assert w.act_skel_model.text() == "SKEL model file…"
+    handle = w.run_predictor("skel")
+    qtbot.waitUntil(lambda: handle.done, timeout=10000)
+    assert handle.state == "finished" and "skel_model" not in spy.seen[-1]
+
+
+def test_a_vanished_file_is_a_clear_error_and_nothing_runs(skel_window, qtbot, dialog, tmp_path):
+    w = skel_window
+    spy = w.registry.get("skel")
+    good = write_skel_pickle(tmp_path / "skel_male.pkl")
+    choose(w, qtbot, dialog, good)
+    good.unlink()
+    n_jobs, n_layers = len(w.runner.history), len(w.doc.layers)
+    w.predictor_actions()["skel"].trigger()
+    assert not w.runner.busy and len(w.runner.history) == n_jobs and len(w.doc.layers) == n_layers
+    assert not spy.seen
+    level, title, message = w.notifications[-1]
+    assert level == "error" and "skel" in title and str(good) in message and "missing" in message
+    assert "missing" in w.statusBar().currentMessage()
+    assert "(missing)" in w.act_skel_model.text()
+    assert w.skel_model.path() == good  # kept: the file may come back (a drive not mounted)
+
+
+def test_without_body_models_the_app_says_how_to_install_it(skel_window, qtbot, dialog, tmp_path, monkeypatch):
+    import app.skel_model as skel_model
+
+    monkeypatch.setattr(skel_model, "body_models_available", lambda: False)
+    w = skel_window
+    good = write_skel_pickle(tmp_path / "skel_female.pkl")
+    choose(w, qtbot, dialog, good)
+    assert w.skel_model.path() == good  # the file is valid: kept for when body-models is there
+    level, _, message = w.notifications[-1]
+    assert level == "warning" and "pip install 'intus[skel-published]'" in message
+    w.notifications.clear()
+    assert w.run_predictor("skel") is None
+    level, _, message = w.notifications[-1]
+    assert level == "error" and "pip install 'intus[skel-published]'" in message and "Intus skeleton" in message
+    assert not w.registry.get("skel").seen
