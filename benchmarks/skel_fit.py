@@ -1,6 +1,6 @@
 """Skeleton fit to posed bodies: time per frame, recovered DOF, vertex distances.
 
-    .venv/bin/python benchmarks/skel_fit.py [--frames 30] [--threads 1]
+    .venv/bin/python benchmarks/skel_fit.py [--frames 30] [--threads 1] [--solvers lm,lbfgs]
 
 1. **Sequence of the rig's own poses** (a walking-like motion: hips, knees, ankles, pelvis,
    spine, shoulders, elbows): frame 0 fitted from the rest pose in stages, the others
@@ -10,6 +10,12 @@
    BSM rig): random flexions of knees, hips, elbows, shoulders and spine; the BSM rig of the
    same shape is fitted by vertex correspondence with regressed joints; prints the mean and
    max vertex distance (the published SKEL-to-SMPL fits: 9-11 mm mean).
+
+Each part runs once per solver (``--solvers``, default ``lm,lbfgs``: the Levenberg-Marquardt
+solver and the former LBFGS one as the baseline, in the same run). The time of a frame is that
+of :func:`~engine.skeleton.fit.fit_to_mesh` (joint regression, set-up, stages, distances); the
+rig (:func:`~engine.skeleton.rig.build_rig`, once per body shape) is built before and timed
+apart.
 
 Target (DESIGN.md): 1 s or less per frame on 2 cores.
 """
@@ -39,7 +45,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--frames", type=int, default=30)
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--bodies", type=int, default=5, help="Anny-posed bodies for part 2")
+    ap.add_argument("--solvers", default="lm,lbfgs", help="comma-separated FitOptions.solver values")
     args = ap.parse_args(argv)
+    solvers = [x.strip() for x in args.solvers.split(",") if x.strip()]
     os.environ.setdefault("INTUS_ANNY_CACHE_DIR", str(Path.home() / ".cache" / "intus" / "anny"))
     import torch
 
@@ -47,11 +55,12 @@ def main(argv: list[str] | None = None) -> int:
     from engine.skeleton.fit import COORDS, FitOptions, fit_sequence, fit_to_mesh
     from engine.skeleton.rig import build_rig
 
-    opts = FitOptions(threads=args.threads)
     model = anny_model()
     t0 = time.perf_counter()
     rig = build_rig(model, {"gender": 0.3, "height": 0.6, "weight": 0.55})
-    print(f"torch {torch.__version__}, fit threads {args.threads}; rig built in {time.perf_counter() - t0:.2f} s")
+    print(f"torch {torch.__version__}, fit threads {args.threads}, {os.cpu_count()} CPUs, load average "
+          f"{', '.join(f'{x:.2f}' for x in os.getloadavg())}; rig built in {time.perf_counter() - t0:.2f} s "
+          "(once per body shape, not part of a frame's time)")
 
     # 1. the rig's own motion
     frames, truth = [], []
@@ -64,23 +73,28 @@ def main(argv: list[str] | None = None) -> int:
         with torch.no_grad():
             frames.append(rig(torch.as_tensor(q[None])).vertices[0].numpy())
         truth.append(q)
-    fits = fit_sequence(rig, frames, options=opts)
     moved = [COORDS.index(d) for d in MOTION]
-    err = np.array([np.degrees(np.abs(f.q[moved] - q[moved])).mean() for f, q in zip(fits, truth)])
-    times = np.array([f.seconds for f in fits])
     print("\n1. sequence of the rig's own poses "
           f"({args.frames} frames, {len(MOTION)} moving DOF, vertex correspondence + regressed joints)")
-    print(f"   first frame (staged, from rest): {times[0]:.2f} s, {fits[0].evaluations} evaluations, "
-          f"DOF error {err[0]:.2f} deg, vertices mean {fits[0].mean_mm:.2f} / max {fits[0].max_mm:.1f} mm")
-    if len(fits) > 1:
-        print(f"   warm frames: {times[1:].mean():.2f} s per frame (max {times[1:].max():.2f}), "
-              f"{np.mean([f.evaluations for f in fits[1:]]):.0f} evaluations, DOF error {err[1:].mean():.2f} deg, "
-              f"vertices mean {np.mean([f.mean_mm for f in fits[1:]]):.2f} / max {max(f.max_mm for f in fits[1:]):.1f} mm")
+    for solver in solvers:
+        fits = fit_sequence(rig, frames, options=FitOptions(threads=args.threads, solver=solver))
+        err = np.array([np.degrees(np.abs(f.q[moved] - q[moved])).mean() for f, q in zip(fits, truth)])
+        times = np.array([f.seconds for f in fits])
+        verdict = "met" if times[0] <= 1.0 else "MISSED"
+        print(f"   [{solver}] first frame (staged, from rest): {times[0]:.2f} s (target <= 1 s: {verdict}), "
+              f"{fits[0].evaluations} evaluations, DOF error {err[0]:.2f} deg, "
+              f"vertices mean {fits[0].mean_mm:.2f} / max {fits[0].max_mm:.1f} mm")
+        if len(fits) > 1:
+            verdict = "met" if times[1:].max() <= 1.0 else "MISSED"
+            print(f"   [{solver}] warm frames: {times[1:].mean():.2f} s per frame (max {times[1:].max():.2f}, "
+                  f"target <= 1 s: {verdict}), {np.mean([f.evaluations for f in fits[1:]]):.0f} evaluations, "
+                  f"DOF error {err[1:].mean():.2f} deg, vertices mean {np.mean([f.mean_mm for f in fits[1:]]):.2f}"
+                  f" / max {max(f.max_mm for f in fits[1:]):.1f} mm")
 
     # 2. Anny's own posed bodies
     rng = np.random.default_rng(0)
     shape = model.shape_from_dict({"gender": 0.3, "height": 0.6, "weight": 0.55})
-    dists, maxs, secs = [], [], []
+    bodies = []
     bones = {"lowerleg01": (0, 0.0, 1.2), "upperleg01": (0, -0.9, 0.2), "lowerarm01": (1, -1.0, 0.2),
              "upperarm01": (0, -0.5, 0.5), "spine03": (0, -0.2, 0.3)}
     for b in range(args.bodies):
@@ -89,14 +103,16 @@ def main(argv: list[str] | None = None) -> int:
             for side in ((".L", ".R") if bone != "spine03" else ("",)):
                 pose[0, model.joint_index(bone + side), axis] = float(rng.uniform(lo, hi))
         with torch.no_grad():
-            v = model(shape, pose).vertices[0].double().numpy()
-        f = fit_to_mesh(rig, v, options=opts)
-        dists.append(f.mean_mm)
-        maxs.append(f.max_mm)
-        secs.append(f.seconds)
+            bodies.append(model(shape, pose).vertices[0].double().numpy())
     print(f"\n2. Anny's own posed bodies ({args.bodies}, random flexions; Anny's skinning, not the BSM rig's)")
-    print(f"   vertex distance mean {np.mean(dists):.1f} mm (per body {', '.join(f'{d:.1f}' for d in dists)}), "
-          f"max {np.max(maxs):.0f} mm; {np.mean(secs):.2f} s per fit")
+    for solver in solvers:
+        fits = [fit_to_mesh(rig, v, options=FitOptions(threads=args.threads, solver=solver)) for v in bodies]
+        dists = [f.mean_mm for f in fits]
+        secs = [f.seconds for f in fits]
+        print(f"   [{solver}] vertex distance mean {np.mean(dists):.2f} mm (per body "
+              f"{', '.join(f'{d:.2f}' for d in dists)}), max {max(f.max_mm for f in fits):.0f} mm; "
+              f"{np.mean(secs):.2f} s per fit (max {max(secs):.2f}), energy "
+              f"{np.mean([f.stages[-1]['energy'] for f in fits]):.3f}")
     return 0
 
 

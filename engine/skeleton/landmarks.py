@@ -16,6 +16,12 @@ only to place sections and rays. ``--png`` renders the template with the landmar
 left, back and right views of the whole body and of the pelvis, knees, feet, shoulders and
 arms) for a visual check.
 
+The build is deterministic: the template is evaluated with torch on one thread (float
+summation order, hence the template's last bits, depends on the thread count), every
+ranking of the picks (extreme vertices and section points, nearest triangles, the ear's
+vertex patch) treats scores within :data:`TIE_MM` of each other as ties broken by vertex
+index, and each landmark stores its vertices in ascending order.
+
 Frame: world LPS mm (+x the subject's left, +y posterior, +z superior). Landmarks are skin
 points: bony landmarks lie deeper by the soft-tissue thickness, which the joint-centre
 methods of :mod:`engine.skeleton.placement` account for where they need it.
@@ -36,6 +42,9 @@ from numpy.typing import NDArray
 from ..errors import InputError, ModelError
 
 RESOURCES = Path(__file__).resolve().parents[2] / "resources" / "landmarks"
+#: scores (mm) closer than this are ties in the builder's rankings (above float32 rounding
+#: of template coordinates, about 1e-4 mm; far below any anatomical difference)
+TIE_MM = 1e-3
 
 #: the landmarks every body-model definition provides (``.L`` / ``.R``: subject's left / right)
 SIDED = (
@@ -214,33 +223,65 @@ def closest_point_on_triangles(p: NDArray, tri: NDArray) -> tuple[NDArray, NDArr
     return pts, bary
 
 
+def _ranked(score: NDArray, *keys: NDArray, tol: float = TIE_MM) -> NDArray[np.int64]:
+    """Indices sorting ``score`` ascending, scores within ``tol`` of each other counting as
+    equal (quantised to ``tol``) and ties broken by ``keys`` (e.g. vertex indices), so that
+    rounding-level differences of the inputs do not reorder near-ties."""
+    q = np.floor(np.asarray(score, float) / tol)
+    return np.lexsort(tuple(np.asarray(k) for k in reversed(keys)) + (q,))
+
+
+def _best(score: NDArray, key: NDArray, tol: float = TIE_MM) -> int:
+    """Index of the largest ``score``; the candidates within ``tol`` of it are ties, broken
+    by the smallest ``key``."""
+    score = np.asarray(score, float)
+    cand = np.flatnonzero(score >= score.max() - tol)
+    return int(cand[np.lexsort((cand, np.asarray(key)[cand]))[0]])
+
+
+def _canonical(verts: Sequence[int], weights: Sequence[float]) -> tuple[tuple[int, ...], tuple[float, ...]]:
+    """A landmark's vertices in ascending order (weights along)."""
+    order = np.argsort(np.asarray(verts), kind="stable")
+    return tuple(int(verts[i]) for i in order), tuple(float(weights[i]) for i in order)
+
+
 def _snap(point: NDArray, v: NDArray, f: NDArray, faces_ok: NDArray | None = None
           ) -> tuple[tuple[int, ...], tuple[float, ...], float]:
-    """Barycentric encoding of the surface point nearest ``point``: (vertices, weights, distance)."""
-    ff = f if faces_ok is None else f[faces_ok]
+    """Barycentric encoding of the surface point nearest ``point``: (vertices ascending,
+    weights, distance). Triangles as near as each other (within :data:`TIE_MM`: a point on an
+    edge or a vertex is on every triangle around it) go to the lowest face index."""
+    face_ids = np.arange(len(f)) if faces_ok is None else np.flatnonzero(faces_ok)
+    ff = f[face_ids]
     centre = v[ff].mean(1)
-    near = np.argsort(np.linalg.norm(centre - point, axis=1))[:200]
+    near = _ranked(np.linalg.norm(centre - point, axis=1), face_ids)[:200]
     pts, bary = closest_point_on_triangles(point, v[ff[near]])
-    k = int(np.argmin(np.linalg.norm(pts - point, axis=1)))
-    keep = bary[k] > 1e-6
-    verts = tuple(int(i) for i in ff[near[k]][keep])
+    dist = np.linalg.norm(pts - point, axis=1)
+    k = _best(-dist, face_ids[near])
+    keep = bary[k] > 1e-4  # smaller weights (within rounding of an edge or a vertex) move it < 0.01 mm
+    verts = [int(i) for i in ff[near[k]][keep]]
     w = bary[k][keep] / bary[k][keep].sum()
-    return verts, tuple(float(x) for x in w), float(np.linalg.norm(pts[k] - point))
+    cv, cw = _canonical(verts, [float(x) for x in w])
+    return cv, cw, float(dist[k])
 
 
-def _section_points(v: NDArray, f: NDArray, origin: NDArray, normal: NDArray, faces_ok: NDArray
-                    ) -> NDArray[np.float64]:
-    """Points where the plane (origin, normal) crosses the edges of the allowed faces."""
+def _section_points(v: NDArray, f: NDArray, origin: NDArray, normal: NDArray, faces_ok: NDArray,
+                    edges: bool = False) -> Any:
+    """Points where the plane (origin, normal) crosses the edges of the allowed faces;
+    ``edges``: also the crossed edges (M, 2) (vertex indices, ascending), as ``(points, edges)``."""
     n = _unit(normal)
     d = (v - origin) @ n
     ff = f[faces_ok]
-    out = []
+    out, ids = [], []
     for a, b in ((0, 1), (1, 2), (2, 0)):
         ia, ib = ff[:, a], ff[:, b]
         cross = (d[ia] > 0) != (d[ib] > 0)
         t = d[ia[cross]] / (d[ia[cross]] - d[ib[cross]])
         out.append(v[ia[cross]] + t[:, None] * (v[ib[cross]] - v[ia[cross]]))
-    return np.concatenate(out) if out else np.zeros((0, 3))
+        ids.append(np.sort(np.stack([ia[cross], ib[cross]], 1), 1))
+    pts = np.concatenate(out) if out else np.zeros((0, 3))
+    if edges:
+        return pts, (np.concatenate(ids) if ids else np.zeros((0, 2), np.int64))
+    return pts
 
 
 def _ray_hit(v: NDArray, f: NDArray, origin: NDArray, direction: NDArray, faces_ok: NDArray) -> NDArray:
@@ -270,8 +311,13 @@ def build_anny_landmarks(model: Any | None = None) -> LandmarkSet:
     if model is None:
         from ..body.anny_model import anny_model
         model = anny_model()
-    with torch.no_grad():
-        out = model(model.default_shape(), model.zero_pose())
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # the template's last bits must not depend on the thread count
+    try:
+        with torch.no_grad():
+            out = model(model.default_shape(), model.zero_pose())
+    finally:
+        torch.set_num_threads(threads)
     v = out.vertices[0].double().numpy()
     jt = out.joints[0].double().numpy()
     f = np.asarray(model.faces)
@@ -300,21 +346,25 @@ def _build(v: NDArray, f: NDArray, joint: dict[str, NDArray], labels: NDArray, s
         return (v[list(verts)] * np.array(w)[:, None]).sum(0)
 
     def add_patch(name: str, idx: NDArray, desc: str, rule: str) -> NDArray:
-        idx = np.asarray(idx, np.int64)
+        idx = np.sort(np.asarray(idx, np.int64))
         lms.append(Landmark(name, tuple(int(i) for i in idx), tuple([1.0 / len(idx)] * len(idx)), desc, rule))
         return v[idx].mean(0)
 
     def section_extreme(origin: NDArray, normal: NDArray, direction: NDArray, ok: NDArray,
                         keep: Any = None) -> NDArray:
-        pts = _section_points(v, f, np.asarray(origin, float), normal, ok)
+        pts, edges = _section_points(v, f, np.asarray(origin, float), normal, ok, edges=True)
         if keep is not None:
-            pts = pts[keep(pts)]
+            sel = keep(pts)
+            pts, edges = pts[sel], edges[sel]
         if len(pts) == 0:
             raise ModelError(f"landmark section at {np.round(origin, 1)} is empty")
-        return pts[int(np.argmax(pts @ _unit(direction)))]
+        # near-ties (an edge crossed from both of its faces, flat spots) go to the lowest edge
+        key = edges[:, 0] * len(v) + edges[:, 1]
+        return pts[_best(pts @ _unit(direction), key)]
 
     def vertex_extreme(idx: NDArray, direction: NDArray) -> int:
-        return int(idx[np.argmax(v[idx] @ _unit(direction))])
+        idx = np.asarray(idx)
+        return int(idx[_best(v[idx] @ _unit(direction), idx)])
 
     for s, sg in (("L", 1.0), ("R", -1.0)):
         lat = np.array([sg, 0.0, 0.0])
@@ -402,7 +452,7 @@ def _build(v: NDArray, f: NDArray, joint: dict[str, NDArray], labels: NDArray, s
                   "third metacarpophalangeal joint (mean of the skin around it)",
                   "hand vertices within 14 mm of the template's finger3-1 bone head")
         head_v = np.flatnonzero((labels == "head") & mine)
-        add_patch(f"ear.{s}", head_v[np.argsort(-(v[head_v] @ lat))[:30]],
+        add_patch(f"ear.{s}", head_v[_ranked(-(v[head_v] @ lat), head_v)[:30]],
                   "ear (centroid of the auricle's most lateral vertices)", "the 30 most lateral head vertices")
 
     neck = joint["neck01"]

@@ -190,18 +190,48 @@ class Rig:
             raise ModelError(f"skeleton coordinates must be (B, {N_Q}), got {tuple(qt.shape)}")
         if not qt.is_floating_point():
             qt = qt.double()
-        c = self._consts(qt.dtype)
-        w, v_m = c["weights"], c["rest"]
+        transforms, centres = self.compiled_fk(qt)
+        v = self.skin(self.skin_matrix(vertex_indices, qt.dtype), transforms, world=True)
+        return RigOutput(v, self.to_world(centres), transforms)
+
+    def compiled_fk(self, q: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Body transforms (B, nb, 4, 4) and joint centres (B, nb, 3) (model frame, m) of
+        ``q`` (B, 49) by :class:`CompiledTree` (built once, cached)."""
         if "fk" not in self._cache:
             self._cache["fk"] = CompiledTree(self.skeleton.tree)
-        transforms, centres = self._cache["fk"](qt)
-        g = transforms @ c["bind"]  # (B, nb, 4, 4): rest pose -> posed, per body
+        return self._cache["fk"](q)
+
+    def skin_matrix(self, vertex_indices: Any = None, dtype: torch.dtype = torch.float64) -> torch.Tensor:
+        """The linear blend skinning of the vertices (all or ``vertex_indices``) as one
+        matrix ``A`` (N', n_bodies * 4): ``A[v, 4 b + k] = W[v, b] * (v_rest, 1)[k]`` (rest
+        vertices in the model frame, m), so that :meth:`skin` is one matrix product (that of
+        all vertices is cached)."""
+        key = ("skin", dtype)
+        if vertex_indices is None and key in self._cache:
+            return self._cache[key]
+        c = self._consts(dtype)
+        w, v_m = c["weights"], c["rest"]
         if vertex_indices is not None:
             idx = torch.as_tensor(vertex_indices, dtype=torch.long)
             w, v_m = w[idx], v_m[idx]
-        blend = torch.einsum("nj,bjik->bnik", w, g[:, :, :3, :])  # (B, N, 3, 4)
-        v = (blend[..., :3] @ v_m[None, :, :, None])[..., 0] + blend[..., 3]
-        return RigOutput(self.to_world(v), self.to_world(centres), transforms)
+        vh = torch.cat([v_m, torch.ones(len(v_m), 1, dtype=dtype)], 1)
+        a = (w[:, :, None] * vh[:, None, :]).reshape(len(w), -1)
+        if vertex_indices is None:
+            self._cache[key] = a
+        return a
+
+    def skin(self, a: torch.Tensor, transforms: torch.Tensor, world: bool = False) -> torch.Tensor:
+        """Posed vertices (B, N', 3) of the skin matrix ``a`` (:meth:`skin_matrix`) under body
+        ``transforms`` (B, nb, 4, 4) (from :meth:`compiled_fk`), in the model frame (m) or,
+        with ``world``, in world LPS mm: ``v = sum_b W[v, b] T_b(q) inv(T_b(q_rest)) (v_rest, 1)``."""
+        c = self._consts(transforms.dtype)
+        g = transforms[:, :, :3, :] @ c["bind"]  # (B, nb, 3, 4) rest -> posed
+        if world:  # the world rotation and scale folded into the transforms (v is linear in them)
+            g = (MODEL_TO_MM * c["rotation"]) @ g
+        b, nb = g.shape[:2]
+        gp = g.permute(1, 3, 0, 2).reshape(nb * 4, b * 3)
+        v = (a @ gp).reshape(len(a), b, 3).transpose(0, 1)
+        return v + c["translation"] if world else v
 
     __call__ = forward
 
