@@ -110,11 +110,16 @@ def cmd_fit(args: argparse.Namespace) -> int:
 
 
 def cmd_predict(args: argparse.Namespace) -> int:
+    from engine.errors import InputError
     from engine.predictors import discover, export_prediction
 
     registry = discover()
     predictor = registry.get(args.name)
-    inputs = {kind: args.input for kind in predictor.inputs}
+    inputs: dict[str, Any] = {kind: args.input for kind in predictor.inputs}
+    if args.skel_model is not None:
+        if args.name != "skel":
+            raise InputError(f"--skel-model is an option of the skel predictor, not of {args.name!r}")
+        inputs["skel_model"] = str(args.skel_model)
     job = registry.job(args.name, inputs)
     result = job.run(_progress(args, args.name))
     written = export_prediction(predictor, result, Path(args.out))
@@ -220,6 +225,8 @@ def build_parser() -> argparse.ArgumentParser:
     pr.add_argument("name", help="predictor name (see the Predictors menu; e.g. skel)")
     pr.add_argument("input", help="its input, e.g. a fit folder written by 'intus fit'")
     pr.add_argument("--out", required=True, help="folder for the prediction's files")
+    pr.add_argument("--skel-model", metavar="PKL", help="skel: run your published SKEL model "
+                    "(skel_male.pkl / skel_female.pkl; needs intus[skel-published]) instead of Intus's skeleton")
     pr.add_argument("--json", action="store_true")
     pr.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     pr.set_defaults(func=cmd_predict)

@@ -9,7 +9,7 @@ Input ``inputs["fitted_body"]`` (:func:`as_fitted_body` accepts each of these):
 * a dict with ``model`` (``"anny"``), ``shape`` (``{phenotype: value}``) and either
   ``vertices`` ((N, 3) LPS mm) or ``mesh`` (an :class:`engine.mesh.Mesh` of the fitted
   body), or ``pose`` ((J, 3) axis-angle), ``transform`` (a ``WorldTransform`` or its dict)
-  and ``translation_mm``;
+  and ``translation_mm`` (with neither vertices nor pose: the body model's zero pose);
 * a :class:`FittedBody`.
 
 The body model's rig for that shape (:func:`engine.skeleton.rig.build_rig`) is fitted to
@@ -23,11 +23,19 @@ when the surface has the model's topology, nearest points otherwise). Outputs:
 
 Published SKEL: with ``SkelPredictor(published_model="skel_male.pkl")`` or
 ``inputs["skel_model"]`` set, the user's SKEL pickle is run through ``body-models``
-(``pip install 'intus[skel-published]'``) from ``inputs["skel_betas"]`` (10,),
-``inputs["skel_pose"]`` (``{DOF: rad}``, SKEL's 46 names) and ``inputs["skel_translation_mm"]``
-(LPS), or fitted (LBFGS) to ``inputs["skel_vertices"]`` (SKEL topology, LPS mm); outputs
-``bone_meshes``, ``joint_centres``, ``pose``, ``skin``, ``betas``, ``metrics``
-(:mod:`plugins.skel.published`). ``fitted_body`` is not read on this path yet.
+(``pip install 'intus[skel-published]'``; :mod:`plugins.skel.published`). Given a
+``fitted_body`` (any form above; its surface of any topology) SKEL is registered to the
+body's surface, with the Intus BSM joint centres of the same body (the path above; SKEL's
+24 bones carry BSM's names) as joint targets unless ``inputs["skel_joint_targets"]`` is
+given (``{bone: (3,) mm}``, or ``False`` for none); ``inputs["skel_vertices"]`` (N, 3)
+(+ ``skel_faces``) is fitted the same way, by vertex correspondence when it has SKEL's
+vertex count. Without a surface it is posed from ``inputs["skel_betas"]`` (10,),
+``inputs["skel_pose"]`` (``{DOF: rad}``, SKEL's 46 names) and
+``inputs["skel_translation_mm"]`` (LPS). Outputs ``bone_meshes``, ``joint_centres``
+(``{bone: (3,) mm}``), ``pose``, ``skin``, ``betas``, ``bone_scales`` and ``metrics``
+(surface distances both ways, mm); :func:`export_result` writes the posed bones, SKEL's
+parameters, the joints and the metrics. ``InputError`` when there is neither a surface
+nor a pose or shape.
 """
 from __future__ import annotations
 
@@ -147,38 +155,46 @@ class SkelPredictor:
         return self._rigs[key]
 
     def predict(self, inputs: Mapping[str, Any], progress: Progress, cancel: CancelToken) -> dict[str, Any]:
-        import torch
-
-        from engine.body.model import cpu_fit_mode
-        from engine.skeleton.fit import fit_to_mesh
-        from engine.skeleton.placement import SubjectSkeleton
-
         model_file = inputs.get("skel_model", self.published_model)
         if model_file is not None:  # the user's published SKEL pickle (plugins/skel/published.py)
-            from .published import predict_published
-
-            progress(0.05, f"posing the published SKEL of {Path(model_file).name}")
-            res = predict_published(self.published(model_file), inputs, cancel)
-            progress(1.0, "published SKEL posed")
-            return res
+            return self._predict_published(Path(model_file), inputs, progress, cancel)
         if "fitted_body" not in inputs:
             raise ModelError("the skel predictor needs a fitted body")
-        body = as_fitted_body(inputs["fitted_body"])
+        return self._predict_intus(as_fitted_body(inputs["fitted_body"]), progress, cancel)
+
+    def _predict_published(self, model_file: Path, inputs: Mapping[str, Any], progress: Progress,
+                           cancel: CancelToken) -> dict[str, Any]:
+        from .published import predict_published
+
+        skel = self.published(model_file)
+        run = dict(inputs)
+        start = 0.05
+        if inputs.get("fitted_body") is not None and inputs.get("skel_vertices") is None:
+            body = as_fitted_body(inputs["fitted_body"])
+            verts, faces = body_surface(body)
+            run.update(skel_vertices=verts, skel_faces=faces)
+            targets = inputs.get("skel_joint_targets")
+            if targets is None and body.model == "anny":
+                progress(0.02, "placing the Intus skeleton for SKEL's joint targets")
+                intus = self._predict_intus(body, progress.sub(0.02, 0.4), cancel)
+                targets, start = bone_joint_targets(intus), 0.4
+            run["skel_joint_targets"] = targets or None
+        progress(start, f"published SKEL of {model_file.name}")
+        res = predict_published(skel, run, cancel, progress.sub(start, 1.0))
+        progress(1.0, "published SKEL fitted" if res["metrics"] else "published SKEL posed")
+        return res
+
+    def _predict_intus(self, body: FittedBody, progress: Progress, cancel: CancelToken) -> dict[str, Any]:
+        from engine.body.model import cpu_fit_mode
+        from engine.skeleton.fit import fit_to_mesh
+
         model = _body_model(body.model)
         progress(0.02, "placing the skeleton in the body")
         cancel.raise_if_cancelled()
         with cpu_fit_mode(1):
             rig = self.rig_for(model, body.shape)
             cancel.raise_if_cancelled()
-            verts = body.vertices
-            if verts is None:
-                if body.pose is None:
-                    raise InputError("the fitted body has neither vertices nor a pose")
-                with torch.no_grad():
-                    out = model(model.shape_from_dict(body.shape), torch.as_tensor(body.pose[None], dtype=model.dtype),
-                                transform=body.transform,
-                                translation_mm=torch.as_tensor(body.translation_mm[None], dtype=model.dtype))
-                verts = out.vertices[0].double().numpy()
+            verts, _ = body_surface(body, model)
             # the rig lives in the model's native placement: bring the surface there (rotation
             # of the fit's transform undone about the centroid), fit, and map the results back
             rot = np.eye(3) if body.transform is None else np.asarray(body.transform.rotation, float)
@@ -200,15 +216,61 @@ class SkelPredictor:
                 "skeleton": placed, "skin": skin, "metrics": {**fit.metrics(), "ik_residual_mm": rig.skeleton.ik_residual_mm}}
 
 
+def body_surface(body: FittedBody, model: Any = None) -> tuple[NDArray[np.float64], NDArray[np.int64] | None]:
+    """The fitted body's posed surface (world LPS mm) and its triangles (the body model's
+    when the vertex count is the model's; ``None`` when unknown): its vertices, or the body
+    model posed from its shape, pose (the model's zero pose when it has none: a body given by
+    its shape alone, e.g. fitted to measurements) and placement."""
+    import torch
+
+    verts = body.vertices
+    if verts is None:
+        model = model or _body_model(body.model)
+        pose = model.zero_pose() if body.pose is None else torch.as_tensor(body.pose[None], dtype=model.dtype)
+        with torch.no_grad():
+            out = model(model.shape_from_dict(body.shape), pose,
+                        transform=body.transform,
+                        translation_mm=torch.as_tensor(body.translation_mm[None], dtype=model.dtype))
+        verts = out.vertices[0].double().numpy()
+    verts = np.asarray(verts, float)
+    faces = body.faces
+    if faces is None and body.model == "anny":
+        model = model or _body_model(body.model)
+        if len(verts) == model.num_vertices:
+            faces = np.asarray(model.faces, np.int64)
+    return verts, None if faces is None else np.asarray(faces, np.int64)
+
+
+def bone_joint_targets(result: Mapping[str, Any]) -> dict[str, NDArray[np.float64]]:
+    """``{SKEL bone: (3,) mm}`` from an Intus prediction: each BSM bone's joint (the one that
+    moves it) is SKEL's joint of the same bone (the patellae have none in SKEL)."""
+    from engine.skeleton.bsm import BSM_BONES
+
+    tree = result["skeleton"].tree
+    joints = result["joint_centres"]
+    return {b: np.asarray(joints[j], float) for j, b in zip(tree.joint_names, tree.body_names)
+            if b in BSM_BONES and j in joints}
+
+
 def export_result(result: Mapping[str, Any], folder: str | Path, formats: Any = ("obj", "ply", "stl", "glb"),
                   name: str = "skel") -> dict[str, Any]:
     """Write a prediction: ``<name>.osim`` (+ ``Geometry/``), ``<name>.mot``, ``meshes/``
-    (posed bones), ``joints.json`` (mm) and ``metrics.json``. Returns the paths."""
+    (posed bones), ``joints.json`` (mm) and ``metrics.json``; a published-SKEL prediction
+    (no OpenSim model) writes ``meshes/``, ``skel_params.json`` (betas, pose in rad, the
+    model file) and the two JSON files. Returns the paths."""
     from engine.atomic import write_text_atomic
-    from engine.skeleton.export import export_skeleton
+    from engine.skeleton.export import export_skeleton, write_bone_meshes
 
     out = Path(folder)
-    paths = export_skeleton(result["skeleton"], out, q=result["q"], formats=formats, name=name)
+    if "skeleton" in result:
+        paths = export_skeleton(result["skeleton"], out, q=result["q"], formats=formats, name=name)
+    else:
+        paths = {"meshes": write_bone_meshes(result["bone_meshes"], out / "meshes", formats)}
+        params = {"betas": np.asarray(result.get("betas", []), float).tolist(),
+                  "pose_rad": {k: float(v) for k, v in result.get("pose", {}).items()},
+                  "model_file": result.get("model_file")}
+        write_text_atomic(out / "skel_params.json", json.dumps(params, indent=1))
+        paths["params"] = out / "skel_params.json"
     joints = {k: np.asarray(v, float).round(3).tolist() for k, v in result["joint_centres"].items()}
     write_text_atomic(out / "joints.json", json.dumps({"frame": "LPS mm", "joints": joints}, indent=1))
     write_text_atomic(out / "metrics.json", json.dumps(result.get("metrics", {}), indent=1, default=float))

@@ -163,3 +163,31 @@ def test_fit_on_a_dxa_scan_saves_the_fit_and_prints_metrics(tmp_path):
     assert any((tmp_path / "skel").rglob("*.mot"))
     bad = intus("predict", "nope", str(tmp_path / "fit"), "--out", str(tmp_path / "x"))
     assert bad.returncode == 2 and "no predictor named 'nope'" in bad.stderr
+
+    # --skel-model: the published SKEL (a human-shaped stand-in pickle) registered to the same fit
+    pkl = _human_skel_standin(tmp_path / "skel_male.pkl")
+    r = intus("predict", "skel", str(tmp_path / "fit"), "--out", str(tmp_path / "pub"), "--skel-model", str(pkl),
+              "--json")
+    assert r.returncode == 0, r.stderr
+    p = json.loads(r.stdout)
+    assert p["metrics"]["mean_mm"] < 6.0 and p["metrics"]["skel_to_target_mean_mm"] < 6.0
+    assert len(list((tmp_path / "pub").rglob("femur_r*.obj"))) == 1
+    assert json.loads((tmp_path / "pub" / "joints.json").read_text())["frame"] == "LPS mm"
+    missing = intus("predict", "skel", str(tmp_path / "fit"), "--out", str(tmp_path / "y"),
+                    "--skel-model", str(tmp_path / "absent.pkl"))
+    assert missing.returncode == 2 and "absent.pkl" in missing.stderr
+
+
+def _human_skel_standin(path: Path) -> Path:
+    """tests/plugins/skel/skel_standin.py (loaded by path: test folders are separate packages)."""
+    import importlib.util
+    import os
+
+    os.environ.setdefault("INTUS_ANNY_CACHE_DIR", str(Path.home() / ".cache" / "intus" / "anny"))
+    from engine.body.anny_model import anny_model
+
+    src = Path(__file__).resolve().parents[1] / "plugins" / "skel" / "skel_standin.py"
+    spec = importlib.util.spec_from_file_location("intus_test_skel_standin", src)
+    mod = sys.modules[spec.name] = importlib.util.module_from_spec(spec)  # its dataclasses look it up
+    spec.loader.exec_module(mod)
+    return mod.build_standin(anny_model(), path).path

@@ -173,7 +173,7 @@ def test_running_skel_passes_the_file_draws_bones_and_clearing_restores_intus(sk
     w.view3d.reset_camera()
     px = ui.grab(w.view3d).astype(int)
     bone = (px[..., 0] > 110) & (px[..., 0] >= px[..., 2]) & ~bright_before  # ivory, not the blue-grey background
-    assert bone.mean() > 0.004, bone.mean()
+    assert bone.mean() > 0.002, bone.mean()  # the stand-in's tetrahedra, registered to the study's body
     # clearing: the Intus skeleton again, no skel_model input
     w.fill_predictors_menu()
     w.act_skel_intus.trigger()

@@ -15,18 +15,8 @@ from engine.skeleton.osim import load_osim
 from plugins.skel import SkelPredictor, export_result
 from engine.mesh import winding_numbers
 
-SHAPE = {"gender": 0.8, "age": 0.8, "muscle": 0.4, "weight": 0.7, "height": 0.4, "proportions": 0.5}
+from .conftest import BODY_SHAPE as SHAPE
 
-
-@pytest.fixture(scope="module")
-def posed(anny):
-    pose = torch.zeros(1, anny.num_joints, 3)
-    pose[0, anny.joint_index("lowerleg01.R"), 0] = 0.9   # knee flexion
-    pose[0, anny.joint_index("upperleg01.R"), 0] = -0.5  # hip flexion
-    pose[0, anny.joint_index("lowerarm01.L"), 1] = 0.6
-    with torch.no_grad():
-        out = anny(anny.shape_from_dict(SHAPE), pose, translation_mm=torch.tensor([[15.0, -30.0, 920.0]]))
-    return pose[0].numpy(), out.vertices[0].double().numpy()
 
 
 @pytest.fixture(scope="module")

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 import scipy.sparse as sp
 
+import torch  # noqa: E402
 import body_models  # noqa: F401,E402  (in the dev extra: fails, does not skip, where it is missing)
 
 from engine.errors import InputError  # noqa: E402
@@ -15,7 +16,7 @@ from engine.jobs import CancelToken, Progress  # noqa: E402
 from engine.skeleton.bsm import BSM_BONES, POSE_DOF  # noqa: E402
 from engine.skeleton.geometry import opensim_to_lps  # noqa: E402
 from plugins.skel import SkelPredictor  # noqa: E402
-from plugins.skel.published import PublishedSkel, validate_pickle  # noqa: E402
+from plugins.skel.published import AXIS_END, WIDTH_PAIR, PublishedSkel, pose_vector, validate_pickle  # noqa: E402
 
 PARENTS = [-1, 0, 1, 2, 3, 4, 0, 6, 7, 8, 9, 0, 11, 12, 12, 14, 15, 16, 17, 12, 19, 20, 21, 22]
 # joint positions, OpenSim frame (m): +X anterior, +Y up, +Z right
@@ -75,15 +76,48 @@ def test_zero_pose_is_template_plus_shape_blend(standin):
     joints = data["J_regressor_osim"] @ shaped
     for i, name in enumerate(BSM_BONES):
         np.testing.assert_allclose(out.joint_centres[name], opensim_to_lps(joints[i]), atol=1e-3)
-    # bones follow their joint's shape displacement rigidly
-    bones = np.concatenate([m.vertices for m in out.bone_meshes])
-    shift = np.repeat(joints - data["J_regressor_osim"] @ data["skin_template_v"], 4, axis=0)
-    np.testing.assert_allclose(bones, opensim_to_lps(data["skel_template_v"] + shift), atol=1e-3)
     assert [m.name for m in out.bone_meshes] == list(BSM_BONES)
     assert list(out.pose) == list(POSE_DOF) and not any(out.pose.values())
-    # mean shape, zero pose: exactly the bone template
-    bones0 = np.concatenate([m.vertices for m in skel.forward().bone_meshes])
+    # mean shape, zero pose: exactly the bone template, unscaled
+    zero = skel.forward()
+    bones0 = np.concatenate([m.vertices for m in zero.bone_meshes])
     np.testing.assert_allclose(bones0, opensim_to_lps(data["skel_template_v"]), atol=1e-3)
+    assert all(np.allclose(s, 1.0) for s in zero.bone_scales.values())
+
+
+def test_bones_are_scaled_per_bone_and_stay_on_their_joints(standin):
+    """Eq. 4.8: each bone scaled by its limb length ratio in its unposed frame, then posed;
+    both of a limb bone's joints stay on the shaped, posed joints."""
+    _, data, skel = standin
+    betas = np.linspace(-0.6, 0.6, 10)
+    pose = {"knee_angle_r": -0.5, "elbow_flexion_l": 0.7, "lumbar_extension": 0.2}
+    out = skel.forward(betas, pose)
+    rest = skel.forward(betas)
+    j0 = data["J_regressor_osim"] @ data["skin_template_v"]
+    args = (torch.as_tensor(betas), torch.as_tensor(pose_vector(pose)), torch.zeros(3))
+    m = skel.bone_transforms(*args)[0].double().numpy()
+    index = {n: i for i, n in enumerate(BSM_BONES)}
+    for k, name in enumerate(BSM_BONES):
+        at = opensim_to_lps(m[k, :3, :3] @ j0[k] + m[k, :3, 3])
+        np.testing.assert_allclose(at, out.joint_centres[name], atol=1e-3)  # attached at its joint
+        end = AXIS_END.get(name)
+        if end and name not in WIDTH_PAIR:  # a limb bone: its far end on the shaped far joint
+            far = opensim_to_lps(m[k, :3, :3] @ j0[index[end[0]]] + m[k, :3, 3])
+            np.testing.assert_allclose(far, out.joint_centres[end[0]], atol=1e-3)
+            r = (np.linalg.norm(rest.joint_centres[end[0]] - rest.joint_centres[name])
+                 / (1000 * np.linalg.norm(j0[index[end[0]]] - j0[k])))
+            np.testing.assert_allclose(out.bone_scales[name], r, rtol=1e-4)
+    # isotropic for a long bone: distances to its joint scale by its factor, under any pose
+    femur = {mm.name: mm for mm in out.bone_meshes}["femur_r"].vertices
+    femur0 = opensim_to_lps(data["skel_template_v"][4 * index["femur_r"]:4 * index["femur_r"] + 4])
+    d = np.linalg.norm(femur - out.joint_centres["femur_r"], axis=1)
+    d0 = np.linalg.norm(femur0 - opensim_to_lps(j0[index["femur_r"]]), axis=1)
+    np.testing.assert_allclose(d, out.bone_scales["femur_r"][0] * d0, rtol=1e-4)
+    # leaf bones take their parent's mean factor; the pelvis is scaled across by the hip width
+    np.testing.assert_allclose(out.bone_scales["toes_r"], out.bone_scales["calcn_r"].mean(), rtol=1e-5)
+    w = (np.linalg.norm(rest.joint_centres["femur_r"] - rest.joint_centres["femur_l"])
+         / (1000 * np.linalg.norm(j0[index["femur_r"]] - j0[index["femur_l"]])))
+    assert out.bone_scales["pelvis"][1] == pytest.approx(w, rel=1e-4)
 
 
 def test_one_dof_moves_only_its_bones(standin):
