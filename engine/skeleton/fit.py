@@ -20,9 +20,10 @@ vertices, then the trunk and the proximal limb DOF, then every DOF -- starting f
 (the rig's rest pose with the root moved to the target, or a previous frame's result:
 :func:`fit_sequence` warm-starts each frame from the last and runs only the last stage).
 
-Solver (``FitOptions.solver``): ``"lm"`` (default), Levenberg-Marquardt on the energy written
-as a sum of squares (:meth:`_Problem.residuals`) with the joint-limit term kept exact in each
-step's model (it is quadratic in pieces), and a forward-difference Jacobian: one batched rig
+Solver (``FitOptions.solver``): ``"lm"`` (default), Levenberg-Marquardt
+(:func:`engine.skeleton.lm.levenberg_marquardt`, shared with the rest-pose inverse kinematics
+of the skeleton's placement) on the energy written as a sum of squares
+(:meth:`_Problem.residuals`) with the joint-limit term kept exact in each step's model (it is quadratic in pieces), and a forward-difference Jacobian: one batched rig
 evaluation per iteration poses ``q`` and its ``len(free)`` neighbours together (float64).
 It converges in about 20 evaluations where LBFGS took about 110 and ends lower; the former
 ``"lbfgs"`` (torch LBFGS, strong-Wolfe line search, autograd) is kept as the baseline.
@@ -44,6 +45,7 @@ from ..errors import InputError, JobCancelled
 from ..jobs import CancelToken, Progress
 from ..mesh import Mesh
 from .bsm import POSE_DOF, ROOT_TRANSLATION
+from .lm import levenberg_marquardt
 from .placement import joint_centres
 from .rig import N_Q, Rig, rig_vertex_subset
 
@@ -303,99 +305,22 @@ def _run_stage(problem: _Problem, q: torch.Tensor, free: Sequence[str], iteratio
     return qf, e
 
 
-def _solve(a: NDArray, b: NDArray) -> NDArray:
-    try:
-        return np.linalg.solve(a, b)
-    except np.linalg.LinAlgError:
-        return np.linalg.lstsq(a, b, rcond=None)[0]
-
-
-def _limited_step(a: NDArray, g: NDArray, x: NDArray, lo: NDArray, hi: NDArray, w: float) -> NDArray:
-    """The minimiser ``s`` of the model ``g.s + s.a.s + w sum phi(x + s)`` (``a`` positive
-    definite; ``phi(y) = relu(y - hi)^2 + relu(lo - y)^2``, the limit term, exact: it is
-    quadratic in pieces) by semi-smooth Newton on which coordinates lie past a limit."""
-    n = len(x)
-    up, dn = x > hi, x < lo
-    s = np.zeros(n)
-    for _ in range(2 * n + 5):
-        m = a.copy()
-        m[np.diag_indices(n)] += w * (up | dn)
-        rhs = -0.5 * g
-        rhs = rhs - w * np.where(up, x - hi, 0.0) - w * np.where(dn, x - lo, 0.0)
-        s = _solve(m, rhs)
-        y = x + s
-        if ((y > hi) == up).all() and ((y < lo) == dn).all():
-            break
-        up, dn = y > hi, y < lo
-    return s
-
-
 def _lm_stage(problem: _Problem, q: torch.Tensor, free: Sequence[str], iterations: int,
               trunk_only: bool, cancel: CancelToken | None) -> tuple[torch.Tensor, float]:
-    """Levenberg-Marquardt on the ``free`` coordinates (Nielsen's damping update, damping
-    scaled by the diagonal of ``J^T J``; the joint-limit term exact in the step's model, see
-    :func:`_limited_step`, so that steps do not overshoot into a limit the linearisation cannot
-    see). The Jacobian is by forward differences: each evaluation poses the rig once, batched
-    over the point and its ``len(free)`` neighbours, so a trial step's evaluation also gives
-    the Jacobian for the next step. Stops after ``iterations`` steps, or when an accepted step
-    lowers the energy by less than ``_LM_FTOL`` (chamfer: ``_LM_FTOL_CHAMFER``) of it.
-    Returns (q, energy)."""
-    idx = torch.as_tensor([COORDS.index(n) for n in free], dtype=torch.long)
-    n = len(idx)
-    h = problem.opts.fd_step
-    rows = torch.arange(1, n + 1)
-    lo = np.full(n, -np.inf)
-    hi = np.full(n, np.inf)
-    pose = idx < problem.n_pose
-    lo[pose.numpy()] = problem.lo[idx[pose]].numpy()
-    hi[pose.numpy()] = problem.hi[idx[pose]].numpy()
-
-    wl = problem.opts.w_limits
+    """Levenberg-Marquardt on the ``free`` coordinates (:func:`~engine.skeleton.lm.
+    levenberg_marquardt`: forward-difference Jacobian, one batched rig evaluation per
+    iteration, the joint-limit term exact in each step's model). Stops after ``iterations``
+    steps, or when an accepted step lowers the energy by less than ``_LM_FTOL`` (chamfer:
+    ``_LM_FTOL_CHAMFER``) of it. Returns (q, energy)."""
+    n = problem.n_pose
+    lo, hi = np.full(N_Q, -np.inf), np.full(N_Q, np.inf)
+    lo[:n], hi[:n] = problem.lo[:n].numpy(), problem.hi[:n].numpy()
     # nearest points: each step also re-pairs them (ICP-like, linear convergence), so stop sooner
     ftol = _LM_FTOL if problem.correspondence else _LM_FTOL_CHAMFER
-    lo_all, hi_all = problem.lo[: problem.n_pose].numpy(), problem.hi[: problem.n_pose].numpy()
-
-    def limits(qc: torch.Tensor) -> float:  # the limit term of the energy
-        y = qc[: problem.n_pose].numpy()
-        return float(wl * ((np.maximum(y - hi_all, 0) + np.maximum(lo_all - y, 0)) ** 2).sum())
-
-    def evaluate(qc: torch.Tensor) -> tuple[NDArray, NDArray, float]:
-        """-> (J^T J, J^T r, energy) at ``qc``."""
-        qb = qc.expand(n + 1, -1).clone()
-        qb[rows, idx] += h
-        r = problem.residuals(qb, trunk_only, limits=False)
-        dr = (r[1:] - r[0]).numpy()  # (n, M): h * J^T
-        r0 = r[0].numpy()
-        return dr @ dr.T / h ** 2, dr @ r0 / h, float(r0 @ r0) + limits(qc)
-
-    with torch.no_grad():
-        q = q.to(torch.float64)
-        a, g, e = evaluate(q)
-        mu, nu = 1e-3, 2.0  # damping relative to the diagonal of J^T J
-        for _ in range(iterations):
-            if cancel is not None:
-                cancel.raise_if_cancelled()
-            d = np.diag(a)
-            d = np.maximum(d, 1e-9 * d.max() + 1e-30)
-            step = _limited_step(a + mu * np.diag(d), 2 * g, q[idx].numpy(), lo, hi, wl)
-            qn = q.clone()
-            qn[idx] += torch.as_tensor(step, dtype=q.dtype)
-            an, gn, en = evaluate(qn)
-            predicted = -(2 * step @ g + step @ a @ step) + limits(q) - limits(qn)
-            rho = (e - en) / predicted if predicted > 0 else -1.0
-            if rho > 0:
-                done = e - en <= ftol * e
-                q, a, g, e = qn, an, gn, en
-                mu *= max(1 / 3, 1 - (2 * rho - 1) ** 3)
-                nu = 2.0
-                if done:
-                    break
-            else:
-                mu *= nu
-                nu *= 2
-                if mu > 1e12:  # no step decreases the energy: converged to rounding
-                    break
-    return q, e
+    res = levenberg_marquardt(lambda qb: problem.residuals(qb, trunk_only, limits=False), q,
+                              [COORDS.index(k) for k in free], lo, hi, problem.opts.w_limits,
+                              iterations, problem.opts.fd_step, ftol=ftol, cancel=cancel)
+    return res.x, res.energy
 
 
 def _distances(rig: Rig, q: NDArray, target: NDArray, correspondence: bool) -> tuple[float, float, dict]:

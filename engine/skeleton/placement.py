@@ -54,7 +54,9 @@ Two steps, both for one body shape in its rest pose (vertices in world LPS mm):
      distal shank ~1.5x on a wide-kneed body and pushed the malleoli through the skin).
    * **Rest pose** ``q_rest``: inverse kinematics of the scaled skeleton onto the joint
      centres (plus the bony pelvis and acromion points and the epicondylar, malleolar and
-     styloid axes, which fix the long-bone twists), so that ``q = 0`` keeps its anatomical
+     styloid axes, which fix the long-bone twists; the thorax, the lumbar twist and the
+     shoulder blades, which these barely determine, held near neutral; Levenberg-Marquardt
+     to convergence, deterministic), so that ``q = 0`` keeps its anatomical
      meaning (Rajagopal's upright pose) and the body's own rest pose (Anny's A-pose) is a
      pose ``q_rest`` of the subject's skeleton.
    * **Exact joints**: going down the tree, each joint frame on the parent is moved so that
@@ -70,7 +72,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from functools import lru_cache
-from typing import Any, Mapping
+from typing import Any, Callable, Mapping
 
 import numpy as np
 import torch
@@ -85,6 +87,7 @@ from .geometry import MODEL_TO_MM, OPENSIM_TO_LPS, lps_to_opensim, opensim_to_lp
 from .kinematics import (ConstantCurvatureJoint, EllipsoidJoint, JointMotion, KinematicTree,
                          SpatialJoint, fk)
 from .landmarks import LandmarkSet
+from .lm import LMResult, levenberg_marquardt, torch_threads
 
 #: soft-tissue thickness (mm) between a skin landmark and the bone under it; see the module docstring
 SOFT_TISSUE_MM: dict[str, float] = {
@@ -429,7 +432,9 @@ class SubjectSkeleton:
     model frame (m). ``q_rest`` (49,) is the pose of the body's rest surface; ``world`` maps
     the model frame to LPS mm. ``scales[body]`` (3,) the per-axis bone scale; ``centres``
     the regressed joint centres the skeleton was built on (model frame, m); ``bony``: the
-    bony landmarks of the generic skeleton, now on the subject's bones (body, local m).
+    bony landmarks of the generic skeleton, now on the subject's bones (body, local m);
+    ``ik_residual_mm`` the rms joint residual of ``q_rest`` and ``ik`` its solver's report
+    (:meth:`~engine.skeleton.lm.LMResult.report`: energy, iterations, gradient, step, stop).
     """
 
     model: BsmModel
@@ -439,6 +444,7 @@ class SubjectSkeleton:
     centres: JointCentres
     bony: dict[str, tuple[str, NDArray[np.float64]]]
     ik_residual_mm: float = 0.0
+    ik: dict[str, float | str] = field(default_factory=dict)
 
     @property
     def tree(self) -> KinematicTree:
@@ -612,14 +618,58 @@ def _scaled_tree(g: GenericSkeleton, scales: Mapping[str, NDArray]) -> Kinematic
     return _tree(t, x_pf, x_cm, joints)
 
 
+#: weights of the rest-pose IK energy (:func:`_ik`): joint centres and bony points in m^2,
+#: anatomical axes (unit vectors), prior toward ``q = 0`` (m^2 / rad^2; ``neutral``: that of
+#: :data:`_IK_NEUTRAL`), joint-limit penalty
+_IK_WEIGHTS = {"joints": 1.0, "points": 0.3, "axes": 0.002, "prior": 1e-5, "neutral": 1e-2, "limits": 10.0}
+#: DOF held near neutral (``q = 0``, Rajagopal's upright pose) by the stronger prior: the
+#: targets barely determine them -- the thorax has no bony point of its own (its joints fix
+#: only its chord) and the shoulder blades have only the acromion and the glenohumeral
+#: centre. With the weak prior alone the converged rest pose (checked on Anny bodies)
+#: pitched the thorax up to its 45 deg limit against the lumbar spine and the head, and
+#: twisted it 10-20 deg against scapulae slid to their abduction limits (skull, ribs and
+#: shoulder blades through the skin), trading anatomy for a third less residual (joint rms
+#: 9.2 instead of 11.3 mm over 30 adult bodies; the former LBFGS, never converged, stayed
+#: near the upright start at 11.9 mm). 0.1 rad costs as much as a 10 mm joint-centre error.
+_IK_NEUTRAL = ("scapula_", "thorax_", "lumbar_twist")
+#: the IK stops before a step that would lower the energy by this fraction of it or less
+#: (near its rounding; the exact Newton step left is then below about 1e-5 rad)
+_IK_PTOL = 1e-12
+
+
 def _local_point(g: GenericSkeleton, body: str, p_local: NDArray, scales: Mapping[str, NDArray]) -> NDArray:
     return scales[body] * p_local
 
 
-def _ik(tree: KinematicTree, g: GenericSkeleton, jc: JointCentres, scales: Mapping[str, NDArray],
-        q0: NDArray, iterations: int = 60) -> tuple[NDArray, float]:
-    """Rest pose of the scaled skeleton: least squares on joint centres, bony points and
-    anatomical axes (torch LBFGS). Returns (q, rms joint residual in mm)."""
+@lru_cache(maxsize=4)
+def _bone_axes(g: GenericSkeleton) -> dict[str, NDArray[np.float64]]:
+    """The anatomical axes of :data:`_AXIS_POINTS` in their bones' frames (generic skeleton,
+    unit; lateral on both sides as :attr:`JointCentres.axes`), cached per generic skeleton."""
+    rest = None
+    out = {}
+    for s, _ in SIDES:
+        for bone, (a, b) in _AXIS_POINTS.items():
+            body_a, pa = g.bony[f"{a}_{s}"]
+            body_b, pb = g.bony[f"{b}_{s}"]
+            body = f"{bone}_{s}"
+            if body_a != body or body_b != body:  # both points must be on the oriented bone
+                if rest is None:
+                    rest = g.bsm.fk(torch.zeros(1, len(POSE_DOF), dtype=torch.float64))
+                loc = rest.body(body)[0, :3, :3].numpy().T @ (g.rest[f"{a}_{s}"] - g.rest[f"{b}_{s}"])
+            else:
+                loc = pa - pb
+            local = loc if bone == "calcn" else (1.0 if s == "r" else -1.0) * loc
+            out[body] = local / np.linalg.norm(local)
+    return out
+
+
+def _ik_problem(tree: KinematicTree, g: GenericSkeleton, jc: JointCentres, scales: Mapping[str, NDArray]
+                ) -> tuple[Callable[[torch.Tensor], torch.Tensor], NDArray, NDArray, int]:
+    """The rest-pose IK as least squares (:func:`_ik`): ``(residuals, lo, hi, n_joints)``,
+    ``residuals`` ``(B, 49) -> (B, M)`` (joint centres first, ``3 n_joints`` rows in m, then
+    the bony points, the axes and the prior, each row scaled by the square root of its
+    :data:`_IK_WEIGHTS` weight; without the limit term), ``lo``, ``hi`` (49,) the joint
+    limits (none on the root translation)."""
     names = tree.body_names
     jn = tree.joint_names
     targets = [(jn.index(k), v) for k, v in jc.joints.items() if k in jn]
@@ -629,22 +679,7 @@ def _ik(tree: KinematicTree, g: GenericSkeleton, jc: JointCentres, scales: Mappi
     for k in ("ASIS_r", "ASIS_l", "PSIS_r", "PSIS_l", "acromion_r", "acromion_l", "skull_top"):
         body, p = g.bony[k]
         points.append((names.index(body), _local_point(g, body, p, scales), jc.bony[k]))
-    axis_t = []
-    for s, _ in SIDES:
-        for bone, (a, b) in _AXIS_POINTS.items():
-            body_a, pa = g.bony[f"{a}_{s}"]
-            body_b, pb = g.bony[f"{b}_{s}"]
-            body = f"{bone}_{s}"
-            if body_a != body or body_b != body:  # both points must be on the oriented bone
-                ta = g.bsm.fk(torch.zeros(1, len(POSE_DOF), dtype=torch.float64))
-                r = ta.body(body)[0, :3, :3].numpy()
-                va = g.rest[f"{a}_{s}"] - g.rest[f"{b}_{s}"]
-                loc = r.T @ va
-            else:
-                loc = pa - pb
-            sg = 1.0 if s == "r" else -1.0
-            local = loc if bone == "calcn" else sg * loc
-            axis_t.append((names.index(body), local / np.linalg.norm(local), jc.axes[body]))
+    axis_t = [(names.index(body), local, jc.axes[body]) for body, local in _bone_axes(g).items()]
     dt = torch.float64
     ji = torch.tensor([i for i, _ in targets])
     jt = torch.tensor(np.array([v for _, v in targets]), dtype=dt)
@@ -655,36 +690,46 @@ def _ik(tree: KinematicTree, g: GenericSkeleton, jc: JointCentres, scales: Mappi
     ab = torch.tensor([i for i, _, _ in axis_t])
     al = torch.tensor(np.array([a for _, a, _ in axis_t]), dtype=dt)
     at = torch.tensor(np.array([a for _, _, a in axis_t]), dtype=dt)
-    lo = torch.tensor(tree.ranges[:, 0], dtype=dt)
-    hi = torch.tensor(tree.ranges[:, 1], dtype=dt)
     n = len(POSE_DOF)
-    q = torch.tensor(q0[None], dtype=dt, requires_grad=True)
-    opt = torch.optim.LBFGS([q], lr=1.0, max_iter=iterations, line_search_fn="strong_wolfe",
-                            tolerance_grad=1e-10, tolerance_change=1e-14, history_size=20)
+    w = {k: float(np.sqrt(v)) for k, v in _IK_WEIGHTS.items()}
+    prior = torch.as_tensor([w["neutral" if c.startswith(_IK_NEUTRAL) else "prior"] for c in POSE_DOF], dtype=dt)
 
     from .rig import CompiledTree  # vectorised fk (rig imports this module)
     fast = CompiledTree(tree)
 
-    def closure() -> torch.Tensor:
-        opt.zero_grad()
-        transforms, centres = fast(q)
-        e = ((centres[0, ji] - jt) ** 2).sum()
-        tr = transforms[0]
-        wp = (tr[pb, :3, :3] @ pl[..., None])[..., 0] + tr[pb, :3, 3]
-        e = e + 0.3 * ((wp - pt) ** 2).sum()
-        wa = (tr[ab, :3, :3] @ al[..., None])[..., 0]
-        e = e + 0.002 * ((wa - at) ** 2).sum()
-        qq = q[0, :n]
-        e = e + 1e-5 * (qq ** 2).sum() + 10.0 * (torch.relu(q[0] - hi) ** 2 + torch.relu(lo - q[0]) ** 2)[:n].sum()
-        e.backward()
-        return e
+    def residuals(q: torch.Tensor) -> torch.Tensor:
+        b = q.shape[0]
+        tr, centres = fast(q)
+        wp = (tr[:, pb, :3, :3] @ pl[..., None])[..., 0] + tr[:, pb, :3, 3]
+        wa = (tr[:, ab, :3, :3] @ al[..., None])[..., 0]
+        return torch.cat([w["joints"] * (centres[:, ji] - jt).reshape(b, -1),
+                          w["points"] * (wp - pt).reshape(b, -1),
+                          w["axes"] * (wa - at).reshape(b, -1), prior * q[:, :n]], 1)
 
-    for _ in range(2):
-        opt.step(closure)
-    with torch.no_grad():
-        res = fk(tree, q)
-        rms = float(torch.sqrt(((res.joint_centres[0, ji] - jt) ** 2).sum(-1).mean())) * 1000
-    return q.detach()[0].numpy().copy(), rms
+    lo, hi = np.full(len(tree.ranges), -np.inf), np.full(len(tree.ranges), np.inf)
+    lo[:n], hi[:n] = tree.ranges[:n, 0], tree.ranges[:n, 1]
+    return residuals, lo, hi, len(targets)
+
+
+def _ik(tree: KinematicTree, g: GenericSkeleton, jc: JointCentres, scales: Mapping[str, NDArray],
+        q0: NDArray, iterations: int = 60) -> tuple[NDArray, float, LMResult]:
+    """Rest pose of the scaled skeleton: least squares on joint centres, bony points and
+    anatomical axes with a prior toward ``q = 0`` (weak, stronger on :data:`_IK_NEUTRAL`) and
+    the joint-limit penalty (:func:`_ik_problem`, weights :data:`_IK_WEIGHTS`), solved to
+    convergence (:data:`_IK_PTOL`) by Levenberg-Marquardt (:func:`~engine.skeleton.lm.
+    levenberg_marquardt`: all 49 coordinates, one batched forward kinematics per iteration,
+    with the secant second-order term: the residuals stay large, about 10 mm, and
+    Gauss-Newton alone needs more iterations), on one torch thread so that the result does
+    not depend on the caller's thread count: 8-20 iterations, about 0.04 s. Returns (q, rms
+    joint residual in mm, the solver's report)."""
+    residuals, lo, hi, n_joints = _ik_problem(tree, g, jc, scales)
+    with torch_threads(1):
+        res = levenberg_marquardt(residuals, torch.as_tensor(q0, dtype=torch.float64), range(len(q0)), lo, hi,
+                                  _IK_WEIGHTS["limits"], iterations, ptol=_IK_PTOL, secant=True)
+        with torch.no_grad():
+            r = residuals(res.x[None])[0, : 3 * n_joints].reshape(-1, 3)
+    rms = float(torch.sqrt((r ** 2).sum(-1).mean())) * 1000
+    return res.x.numpy().copy(), rms, res
 
 
 def _initial_pose(tree: KinematicTree, jc: JointCentres, g: GenericSkeleton) -> NDArray:
@@ -712,13 +757,13 @@ def place_skeleton(rest_vertices_mm: Any, landmarks: LandmarkSet, generic: Gener
     jc = joint_centres(landmarks.as_dict(v), g, translation_mm)
     scales = bone_scales(jc, g)
     scaled = _scaled_tree(g, scales)
-    q_rest, rms = _ik(scaled, g, jc, scales, _initial_pose(scaled, jc, g), ik_iterations)
+    q_rest, rms, ik = _ik(scaled, g, jc, scales, _initial_pose(scaled, jc, g), ik_iterations)
     hand = {f"hand_{s}": scales[f"hand_{s}"] * g.bony[f"MCP3_{s}"][1] for s, _ in SIDES}
     tree = _exact_tree(scaled, scales, jc, q_rest, hand)
     model = _subject_bsm(g.bsm, tree, scales)
     bony = {k: (b, scales[b] * p) for k, (b, p) in g.bony.items()}
     world = WorldTransform(OPENSIM_TO_LPS, np.asarray(translation_mm, float), MODEL_TO_MM)
-    return SubjectSkeleton(model, q_rest, world, scales, jc, bony, rms)
+    return SubjectSkeleton(model, q_rest, world, scales, jc, bony, rms, ik.report())
 
 
 def _exact_tree(scaled: KinematicTree, scales: Mapping[str, NDArray], jc: JointCentres,

@@ -109,34 +109,6 @@ def test_lm_residuals_square_to_the_energy(rig):
             assert r2.shape[1] == r.shape[1] - p.n_pose
 
 
-def test_limited_step_minimises_the_model_with_the_exact_limit_term():
-    from engine.skeleton.fit import _limited_step
-
-    rng = np.random.default_rng(4)
-    m = rng.normal(size=(8, 8))
-    a = m @ m.T + 0.5 * np.eye(8)
-    g = rng.normal(size=8)
-    x = np.r_[0.2, np.zeros(7)]  # the first coordinate starts past its upper limit
-    lo, hi = np.full(8, -0.05), np.full(8, 0.05)
-    lo[-1], hi[-1] = -np.inf, np.inf  # e.g. a translation: no limits
-    w = 1e3
-
-    def model(z):
-        y = x + z
-        return g @ z + z @ a @ z + w * ((np.maximum(y - hi, 0) + np.maximum(lo - y, 0)) ** 2).sum()
-
-    np.testing.assert_allclose(_limited_step(a, g, x, np.full(8, -np.inf), np.full(8, np.inf), w),
-                               np.linalg.solve(2 * a, -g))  # no limits: the Newton step
-    s = _limited_step(a, g, x, lo, hi, w)
-    y = x + s
-    grad = g + 2 * a @ s + 2 * w * (np.maximum(y - hi, 0) - np.maximum(lo - y, 0))
-    assert np.abs(grad).max() < 1e-9  # stationary, and the model is convex: the minimiser
-    assert model(s) < model(np.zeros(8))
-    assert np.all(y[:-1] < hi[:-1] + 0.01) and np.all(y[:-1] > lo[:-1] - 0.01)  # limits nearly hold
-    for _ in range(100):
-        assert model(s + rng.normal(scale=0.01, size=8)) >= model(s)
-
-
 def test_the_former_lbfgs_solver_is_kept_and_lm_is_at_least_as_good(rig):
     q_true, v, joints = _pose(rig, MOVES)
     lm = fit_to_mesh(rig, v, target_joints=joints)

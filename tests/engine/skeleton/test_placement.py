@@ -141,3 +141,62 @@ def test_rotation_between_is_the_smallest_rotation():
         axis = np.cross(a, b)
         np.testing.assert_allclose(r @ axis, axis, atol=1e-9)  # turns about a x b only
     np.testing.assert_allclose(rotation_between([1, 0, 0], [-1, 0, 0]) @ [1, 0, 0], [-1, 0, 0], atol=1e-12)
+
+
+def _ik_energy(sk, q):
+    """The rest-pose IK's energy (its residuals and limit term) of skeleton ``sk`` at ``q``."""
+    from engine.skeleton.placement import _IK_WEIGHTS, _ik_problem, _scaled_tree, generic_skeleton
+
+    g = generic_skeleton()
+    residuals, lo, hi, _ = _ik_problem(_scaled_tree(g, sk.scales), g, sk.centres, sk.scales)
+    lim = torch.as_tensor(np.isfinite(lo))
+    lo_t, hi_t = torch.as_tensor(lo)[lim], torch.as_tensor(hi)[lim]
+    r = residuals(q[None])[0]
+    y = q[lim]
+    return (r ** 2).sum() + _IK_WEIGHTS["limits"] * ((torch.relu(y - hi_t) + torch.relu(lo_t - y)) ** 2).sum()
+
+
+def test_rest_pose_ik_converges_to_a_minimum(rig):
+    """Levenberg-Marquardt ends at a minimum of the IK energy, checked independently of the
+    solver: the autograd gradient vanishes and the Newton step (exact Hessian) is tiny."""
+    sk = rig.skeleton
+    assert sk.ik["stop"] == "ptol" and sk.ik["evaluations"] < 60, sk.ik
+    q = torch.as_tensor(sk.q_rest).clone().requires_grad_(True)
+    e = _ik_energy(sk, q)
+    (grad,) = torch.autograd.grad(e, q)
+    assert float(e.detach()) == pytest.approx(sk.ik["energy"], rel=1e-12)
+    hess = torch.autograd.functional.hessian(lambda z: _ik_energy(sk, z), q.detach())
+    newton = torch.linalg.solve(hess, grad)
+    assert float(grad.abs().max()) < 1e-6 and float(newton.abs().max()) < 1e-4, (grad, newton)
+    assert torch.linalg.eigvalsh(hess).min() > 0  # a minimum, not a saddle
+    # below the former LBFGS solver's joint residual on this body (10.06 mm; now 9.42 mm)
+    assert sk.ik_residual_mm < 10.0
+    # the thorax, the lumbar twist and the shoulder blades stay near neutral (without their
+    # prior the minimum pitched the thorax to 45 deg and slid the scapulae to their limits)
+    from engine.skeleton.bsm import POSE_DOF
+    from engine.skeleton.placement import _IK_NEUTRAL
+
+    neutral = [i for i, c in enumerate(POSE_DOF) if c.startswith(_IK_NEUTRAL)]
+    assert np.abs(sk.q_rest[neutral]).max() < 0.2
+
+
+def test_rest_pose_is_independent_of_the_thread_count_and_stable_under_tiny_changes(anny):
+    lms = anny_landmarks()
+    v = _rest(anny, SHAPES[2])
+    old = torch.get_num_threads()
+    try:
+        torch.set_num_threads(1)
+        one = place_skeleton(v, lms)
+        torch.set_num_threads(2)
+        two = place_skeleton(v, lms)
+    finally:
+        torch.set_num_threads(old)
+    nudged = place_skeleton(v + np.random.default_rng(0).normal(scale=1e-9, size=v.shape), lms)
+    upright = one.q_rest.copy()
+    upright[: len(upright) - 3] = 0.0  # q = 0: Rajagopal's upright pose, the rest pose's root
+    for other, tol in ((two, 1e-6), (nudged, 0.01)):  # mm
+        for q in (None, upright):
+            a, b = one.joint_centres_mm(q), other.joint_centres_mm(q)
+            err = max(float(np.linalg.norm(a[k] - b[k])) for k in a)
+            assert err < tol, (q is None, err)
+        assert np.abs(other.q_rest - one.q_rest).max() < 1e-4
