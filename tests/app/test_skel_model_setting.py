@@ -2,59 +2,32 @@
 the skel predictor run from the app with it (a stand-in pickle of the real structure)."""
 from __future__ import annotations
 
-import pickle
 from pathlib import Path
 
 import numpy as np
 import pytest
-import scipy.sparse as sp
 
 from engine.predictors import Registry
-from engine.skeleton.bsm import BSM_BONES
 from engine.study import Study
 from plugins.skel import SkelPredictor
 
-PARENTS = [-1, 0, 1, 2, 3, 4, 0, 6, 7, 8, 9, 0, 11, 12, 12, 14, 15, 16, 17, 12, 19, 20, 21, 22]
-# joint positions, OpenSim frame (m): +X anterior, +Y up, +Z right
-JOINTS = np.array([
-    [0, 0.95, 0], [0, 0.88, 0.08], [0, 0.50, 0.09], [0, 0.10, 0.09], [-0.02, 0.05, 0.09], [0.15, 0.02, 0.09],
-    [0, 0.88, -0.08], [0, 0.50, -0.09], [0, 0.10, -0.09], [-0.02, 0.05, -0.09], [0.15, 0.02, -0.09],
-    [0, 1.05, 0], [0, 1.20, 0], [0, 1.55, 0],
-    [-0.05, 1.40, 0.15], [0, 1.42, 0.20], [0, 1.12, 0.22], [0.01, 1.10, 0.23], [0, 0.85, 0.24],
-    [-0.05, 1.40, -0.15], [0, 1.42, -0.20], [0, 1.12, -0.22], [0.01, 1.10, -0.23], [0, 0.85, -0.24],
-])
-TET = np.array([[0.01, 0, 0], [0, 0.01, 0], [0, 0, 0.01], [-0.01, -0.01, -0.01]])
-TET_F = np.array([[0, 1, 2], [0, 1, 3], [0, 2, 3], [1, 2, 3]])
+def _standin_module():
+    """tests/plugins/skel/skel_standin.py, loaded by path (test folders are separate packages)."""
+    import importlib.util
+    import sys
+
+    src = Path(__file__).resolve().parents[1] / "plugins" / "skel" / "skel_standin.py"
+    spec = importlib.util.spec_from_file_location("intus_test_skel_standin", src)
+    if spec.name not in sys.modules:
+        mod = sys.modules[spec.name] = importlib.util.module_from_spec(spec)  # its dataclasses look it up
+        spec.loader.exec_module(mod)
+    return sys.modules[spec.name]
 
 
 def write_skel_pickle(path: Path, seed: int = 0, drop=()) -> Path:
-    """A stand-in for skel_male.pkl: SKEL's keys and array layouts (scipy sparse weights and
-    regressors), a small tetrahedron of skin and a larger one of bone per joint."""
-    rng = np.random.default_rng(seed)
-    n = len(PARENTS)
-    skin_v = (JOINTS[:, None] + TET[None]).reshape(-1, 3)
-    owner = np.repeat(np.arange(n), 4)
-    faces = (TET_F[None] + 4 * np.arange(n)[:, None, None]).reshape(-1, 3)
-    onehot = sp.csc_matrix((np.ones(4 * n), (np.arange(4 * n), owner)), shape=(4 * n, n))
-    regressor = sp.csr_matrix((np.full(4 * n, 0.25), (owner, np.arange(4 * n))), shape=(n, 4 * n))
-    bone_v = (JOINTS[:, None] + 4 * TET[None]).reshape(-1, 3)
-    rel = JOINTS - JOINTS[np.maximum(PARENTS, 0)]
-    rel[0] = JOINTS[0]
-    apose = np.tile(np.eye(4), (n, 1, 1))
-    apose[:, :3, 3] = rel
-    data = {
-        "skin_template_v": skin_v, "skin_template_f": faces.astype(np.uint32),
-        "shapedirs": rng.normal(0, 0.01, (4 * n, 3, 16)), "posedirs": rng.normal(0, 0.01, (4 * n, 3, 207)),
-        "skin_weights": onehot, "J_regressor_osim": regressor, "J_regressor": regressor,
-        "osim_kintree_table": np.array([PARENTS, list(range(n))], np.int64),
-        "skel_template_v": bone_v, "skel_template_f": faces.astype(np.uint32),
-        "skel_weights": onehot, "skel_weights_rigid": onehot,
-        "apose_rel_transfo": apose, "per_joint_rot": np.tile(np.eye(3), (n, 1, 1)), "bone_names": list(BSM_BONES),
-    }
-    for k in drop:
-        del data[k]
-    with open(path, "wb") as f:
-        pickle.dump(data, f)
+    """A stand-in for skel_male.pkl (SKEL's keys and array layouts): a small tetrahedron of
+    skin and a larger one of bone per joint (large enough to be seen in the 3-D view)."""
+    _standin_module().write_tetra_standin(path, np.random.default_rng(seed), drop, bone_size=4.0, bone_offset_m=(0, 0, 0))
     return path
 
 

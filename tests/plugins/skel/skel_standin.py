@@ -215,3 +215,50 @@ def build_standin(model: Any, path: Path, *, samples: int = 48, reduction: float
     with open(path, "wb") as fh:
         pickle.dump(data, fh)
     return Standin(path, data, vmap, model)
+
+
+# --- the small stand-in: a tetrahedron of skin and one of bone per joint ---------------------
+TETRA_PARENTS = [-1, 0, 1, 2, 3, 4, 0, 6, 7, 8, 9, 0, 11, 12, 12, 14, 15, 16, 17, 12, 19, 20, 21, 22]
+#: its joint positions, OpenSim frame (m): +X anterior, +Y up, +Z right
+TETRA_JOINTS = np.array([
+    [0, 0.95, 0], [0, 0.88, 0.08], [0, 0.50, 0.09], [0, 0.10, 0.09], [-0.02, 0.05, 0.09], [0.15, 0.02, 0.09],
+    [0, 0.88, -0.08], [0, 0.50, -0.09], [0, 0.10, -0.09], [-0.02, 0.05, -0.09], [0.15, 0.02, -0.09],
+    [0, 1.05, 0], [0, 1.20, 0], [0, 1.55, 0],
+    [-0.05, 1.40, 0.15], [0, 1.42, 0.20], [0, 1.12, 0.22], [0.01, 1.10, 0.23], [0, 0.85, 0.24],
+    [-0.05, 1.40, -0.15], [0, 1.42, -0.20], [0, 1.12, -0.22], [0.01, 1.10, -0.23], [0, 0.85, -0.24],
+])
+_TET = np.array([[0.01, 0, 0], [0, 0.01, 0], [0, 0, 0.01], [-0.01, -0.01, -0.01]])
+_TET_F = np.array([[0, 1, 2], [0, 1, 3], [0, 2, 3], [1, 2, 3]])
+
+
+def write_tetra_standin(path: Path, rng: np.random.Generator, drop: tuple[str, ...] = (), bone_size: float = 2.0,
+                        bone_offset_m: tuple[float, float, float] = (0.0, -0.03, 0.0)) -> dict[str, Any]:
+    """A tiny SKEL pickle (real key names, scipy sparse weights and regressors): per joint a
+    1 cm tetrahedron of skin and one ``bone_size`` times larger of bone, shifted by
+    ``bone_offset_m``, rigidly weighted; random shape and pose blend shapes. ``drop``: keys to
+    leave out. Returns the dict written."""
+    n = len(TETRA_PARENTS)
+    skin_v = (TETRA_JOINTS[:, None] + _TET[None]).reshape(-1, 3)
+    owner = np.repeat(np.arange(n), 4)
+    faces = (_TET_F[None] + 4 * np.arange(n)[:, None, None]).reshape(-1, 3)
+    onehot = sp.csc_matrix((np.ones(4 * n), (np.arange(4 * n), owner)), shape=(4 * n, n))
+    regressor = sp.csr_matrix((np.full(4 * n, 0.25), (owner, np.arange(4 * n))), shape=(n, 4 * n))
+    bone_v = (TETRA_JOINTS[:, None] + bone_size * _TET[None] + np.asarray(bone_offset_m)).reshape(-1, 3)
+    rel = TETRA_JOINTS - TETRA_JOINTS[np.maximum(TETRA_PARENTS, 0)]
+    rel[0] = TETRA_JOINTS[0]
+    apose = np.tile(np.eye(4), (n, 1, 1))
+    apose[:, :3, 3] = rel
+    data = {
+        "skin_template_v": skin_v, "skin_template_f": faces.astype(np.uint32),
+        "shapedirs": rng.normal(0, 0.01, (4 * n, 3, 16)), "posedirs": rng.normal(0, 0.01, (4 * n, 3, 207)),
+        "skin_weights": onehot, "J_regressor_osim": regressor, "J_regressor": regressor,
+        "osim_kintree_table": np.array([TETRA_PARENTS, list(range(n))], np.int64),
+        "skel_template_v": bone_v, "skel_template_f": faces.astype(np.uint32),
+        "skel_weights": onehot, "skel_weights_rigid": onehot,
+        "apose_rel_transfo": apose, "per_joint_rot": np.tile(np.eye(3), (n, 1, 1)), "bone_names": list(BSM_BONES),
+    }
+    for k in drop:
+        del data[k]
+    with open(path, "wb") as f:
+        pickle.dump(data, f)
+    return data

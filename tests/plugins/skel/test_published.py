@@ -2,11 +2,8 @@
 vertex counts, real key names, scipy sparse matrices), loaded through body-models."""
 from __future__ import annotations
 
-import pickle
-
 import numpy as np
 import pytest
-import scipy.sparse as sp
 
 import torch  # noqa: E402
 import body_models  # noqa: F401,E402  (in the dev extra: fails, does not skip, where it is missing)
@@ -18,52 +15,15 @@ from engine.skeleton.geometry import opensim_to_lps  # noqa: E402
 from plugins.skel import SkelPredictor  # noqa: E402
 from plugins.skel.published import AXIS_END, WIDTH_PAIR, PublishedSkel, pose_vector, validate_pickle  # noqa: E402
 
-PARENTS = [-1, 0, 1, 2, 3, 4, 0, 6, 7, 8, 9, 0, 11, 12, 12, 14, 15, 16, 17, 12, 19, 20, 21, 22]
-# joint positions, OpenSim frame (m): +X anterior, +Y up, +Z right
-JOINTS = np.array([
-    [0, 0.95, 0], [0, 0.88, 0.08], [0, 0.50, 0.09], [0, 0.10, 0.09], [-0.02, 0.05, 0.09], [0.15, 0.02, 0.09],
-    [0, 0.88, -0.08], [0, 0.50, -0.09], [0, 0.10, -0.09], [-0.02, 0.05, -0.09], [0.15, 0.02, -0.09],
-    [0, 1.05, 0], [0, 1.20, 0], [0, 1.55, 0],
-    [-0.05, 1.40, 0.15], [0, 1.42, 0.20], [0, 1.12, 0.22], [0.01, 1.10, 0.23], [0, 0.85, 0.24],
-    [-0.05, 1.40, -0.15], [0, 1.42, -0.20], [0, 1.12, -0.22], [0.01, 1.10, -0.23], [0, 0.85, -0.24],
-])
-TET = np.array([[0.01, 0, 0], [0, 0.01, 0], [0, 0, 0.01], [-0.01, -0.01, -0.01]])
-TET_F = np.array([[0, 1, 2], [0, 1, 3], [0, 2, 3], [1, 2, 3]])
+from .skel_standin import TETRA_JOINTS, write_tetra_standin  # noqa: E402
 
-
-def write_standin(path, rng, drop=()):
-    """A SKEL pickle: a tetrahedron of skin and one of bone per joint, rigidly weighted."""
-    n = len(PARENTS)
-    skin_v = (JOINTS[:, None] + TET[None]).reshape(-1, 3)
-    owner = np.repeat(np.arange(n), 4)
-    faces = (TET_F[None] + 4 * np.arange(n)[:, None, None]).reshape(-1, 3)
-    onehot = sp.csc_matrix((np.ones(4 * n), (np.arange(4 * n), owner)), shape=(4 * n, n))
-    regressor = sp.csr_matrix((np.full(4 * n, 0.25), (owner, np.arange(4 * n))), shape=(n, 4 * n))
-    bone_v = (JOINTS[:, None] + 2 * TET[None] + np.array([0.0, -0.03, 0.0])).reshape(-1, 3)
-    rel = JOINTS - JOINTS[np.maximum(PARENTS, 0)]
-    rel[0] = JOINTS[0]
-    apose = np.tile(np.eye(4), (n, 1, 1))
-    apose[:, :3, 3] = rel
-    data = {
-        "skin_template_v": skin_v, "skin_template_f": faces.astype(np.uint32),
-        "shapedirs": rng.normal(0, 0.01, (4 * n, 3, 16)), "posedirs": rng.normal(0, 0.01, (4 * n, 3, 207)),
-        "skin_weights": onehot, "J_regressor_osim": regressor, "J_regressor": regressor,
-        "osim_kintree_table": np.array([PARENTS, list(range(n))], np.int64),
-        "skel_template_v": bone_v, "skel_template_f": faces.astype(np.uint32),
-        "skel_weights": onehot, "skel_weights_rigid": onehot,
-        "apose_rel_transfo": apose, "per_joint_rot": np.tile(np.eye(3), (n, 1, 1)), "bone_names": list(BSM_BONES),
-    }
-    for k in drop:
-        del data[k]
-    with open(path, "wb") as f:
-        pickle.dump(data, f)
-    return data
+JOINTS = TETRA_JOINTS
 
 
 @pytest.fixture(scope="module")
 def standin(tmp_path_factory):
     path = tmp_path_factory.mktemp("skel") / "skel_male.pkl"
-    data = write_standin(path, np.random.default_rng(0))
+    data = write_tetra_standin(path, np.random.default_rng(0))
     return path, data, PublishedSkel(path)
 
 
@@ -141,7 +101,7 @@ def test_one_dof_moves_only_its_bones(standin):
 
 def test_bad_files_name_the_file(tmp_path):
     path = tmp_path / "skel_female.pkl"
-    write_standin(path, np.random.default_rng(1), drop=("skel_weights_rigid", "per_joint_rot"))
+    write_tetra_standin(path, np.random.default_rng(1), drop=("skel_weights_rigid", "per_joint_rot"))
     with pytest.raises(InputError, match="skel_weights_rigid") as err:
         validate_pickle(path)
     assert str(path) in str(err.value)
