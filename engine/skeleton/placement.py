@@ -24,8 +24,9 @@ Two steps, both for one body shape in its rest pose (vertices in world LPS mm):
      of OpenSim's Scale tool (Delp et al. 2007, IEEE TBME 54:1940) applied in the ISB frame.
    * **Glenohumeral centre**: the generic model's offset from the bony acromion to its
      humeral-head centre, in the trunk frame (z between the acromions, y superior), scaled
-     by the subject's bi-acromial breadth (same scaled-generic method); the skin acromion is
-     moved 8 mm into the body first (assumed thickness).
+     per axis as the shoulder blade that carries both (:func:`thorax_scale`: bi-acromial
+     breadth across, thorax height up, C7 -> jugular notch depth; same scaled-generic
+     method); the skin acromion is moved 8 mm into the body first (assumed thickness).
    * **C7/T1 joint**: from the C7 spinous process and the jugular notch skin landmarks, as
      in Reed et al. 1999 (SAE 1999-01-0959): the joint's position in the sagittal frame of
      the C7 -> notch segment, normalised by its length, taken from the Rajagopal 2015 model's
@@ -48,7 +49,9 @@ Two steps, both for one body shape in its rest pose (vertices in world LPS mm):
      wrist, lumbar L5/S1 -> T12/L1, thorax T12/L1 -> C7/T1, head C1 -> skull top, foot heel
      -> toe, hand wrist -> MCP3; head width from the ears), widths from skeletal breadths measured on the body (skin
      breadth minus twice the soft tissue): bicristal (pelvis width), bi-acromial (thorax
-     width, scapulae), bi-trochanteric (femur), knee (patella), elbow and wrist breadths;
+     width; the scapulae take the thorax' three scales, as they lie on it, and their
+     ellipsoid joint keeps its rest contact where the scaled thorax puts it),
+     bi-trochanteric (femur), knee (patella), elbow and wrist breadths;
      the tibia (which carries the fibula) spans two breadths and takes the geometric mean
      of the knee and bimalleolar scales (a knee-only scale, the old rule, widened the
      distal shank ~1.5x on a wide-kneed body and pushed the malleoli through the skin).
@@ -356,10 +359,6 @@ def joint_centres(landmarks_mm: Mapping[str, Any], generic: GenericSkeleton | No
         inward = -_unit(r_t @ np.array([0.0, 1.0, 0.6 * sg]))  # the landmark rule's direction
         bony[f"acromion_{s}"] = lm[f"acromion.{S}"] + t["acromion"] * inward
     biacromial = float(np.linalg.norm(bony["acromion_r"] - bony["acromion_l"]))
-    g_biac = float(np.linalg.norm(g.rest["acromion_r"] - g.rest["acromion_l"]))
-    for s, _ in SIDES:  # generic offset acromion -> humeral head, generic trunk axes = model axes
-        d = g.joints[f"acromial_{s}"] - g.rest[f"acromion_{s}"]
-        joints[f"acromial_{s}"] = bony[f"acromion_{s}"] + r_t @ d * (biacromial / g_biac)
     # spine
     c7_b = lm["C7"] - t["C7"] * r_t[:, 0] * -1.0  # C7 skin is posterior: move anteriorly
     ij_b = lm["suprasternale"] - t["suprasternale"] * r_t[:, 0]
@@ -368,6 +367,13 @@ def joint_centres(landmarks_mm: Mapping[str, Any], generic: GenericSkeleton | No
     joints["thorax_spine"] = _uncoords(c, lm["C7"], lm["suprasternale"], lateral)
     c = _coords(g.joints["lumbar_spine"], g.joints["lumbosacral"], g.joints["thorax_spine"], np.array([0, 0, 1.0]))
     joints["lumbar_spine"] = _uncoords(c, joints["lumbosacral"], joints["thorax_spine"], lateral)
+    # glenohumeral centres: the generic offset acromion -> humeral head (generic trunk axes =
+    # model axes) scaled per axis as the scapula that carries both is (:func:`thorax_scale`)
+    s_scap = thorax_scale(g, lm["C7"], lm["suprasternale"], joints["lumbar_spine"], joints["thorax_spine"],
+                          biacromial)
+    for s, _ in SIDES:
+        d = g.joints[f"acromial_{s}"] - g.rest[f"acromion_{s}"]
+        joints[f"acromial_{s}"] = bony[f"acromion_{s}"] + r_t @ (d * s_scap)
     bony["skull_top"] = lm["vertex"] - t["vertex"] * up
     c = _coords(g.joints["head_spine"], g.joints["thorax_spine"], g.rest["skull_top"], np.array([0, 0, 1.0]))
     joints["head_spine"] = _uncoords(c, joints["thorax_spine"], bony["skull_top"], lateral)
@@ -501,6 +507,21 @@ def _clamp(x: float) -> float:
     return float(np.clip(x, *_SCALE_RANGE))
 
 
+def thorax_scale(g: GenericSkeleton, c7_skin: NDArray, ij_skin: NDArray, lumbar_spine: NDArray,
+                 thorax_spine: NDArray, biacromial: float) -> NDArray[np.float64]:
+    """Scale (x depth, y height, z width; m / m) of the thorax and of the shoulder blades on
+    it: depth from the C7 -> jugular notch skin distance (generic: Rajagopal's C7 -> CLAV
+    markers), height from the T12/L1 -> C7/T1 joint distance, width from the bony
+    bi-acromial breadth (model frame points, m)."""
+    def dist(a: NDArray, b: NDArray) -> float:
+        return float(np.linalg.norm(np.asarray(a) - np.asarray(b)))
+
+    s_depth = _clamp(dist(c7_skin, ij_skin) / dist(g.markers["C7"], g.markers["CLAV"]))
+    s_height = _clamp(dist(thorax_spine, lumbar_spine) / dist(g.joints["thorax_spine"], g.joints["lumbar_spine"]))
+    s_width = _clamp(biacromial / dist(g.rest["acromion_r"], g.rest["acromion_l"]))
+    return np.array([s_depth, s_height, s_width])
+
+
 def bone_scales(jc: JointCentres, g: GenericSkeleton) -> dict[str, NDArray[np.float64]]:
     """Per-bone, per-axis scale factors (bone frame axes x, y, z) from joint-to-joint lengths
     and skeletal breadths (see the module docstring)."""
@@ -525,13 +546,10 @@ def bone_scales(jc: JointCentres, g: GenericSkeleton) -> dict[str, NDArray[np.fl
     g_hips = 0.5 * (gj["hip_r"] + gj["hip_l"])
     sy = _clamp(float((asis - hips) @ y_p) / float((g_isb[:3, 3] - g_hips) @ g_isb[:3, 1]))
     out["pelvis"] = np.array([sx, sy, sz])
-    s_biac = _clamp(b["biacromial"] / dist(gr["acromion_r"], gr["acromion_l"]))
-    g_c7ij = dist(g.markers["C7"], g.markers["CLAV"])
-    s_depth = _clamp(dist(jc.skin["C7"], jc.skin["suprasternale"]) / g_c7ij)
     s_lumbar = length("lumbosacral", "lumbar_spine")
-    s_thorax = length("lumbar_spine", "thorax_spine")
     out["lumbar_body"] = np.array([s_lumbar, s_lumbar, s_lumbar])
-    out["thorax"] = np.array([s_depth, s_thorax, s_biac])
+    out["thorax"] = thorax_scale(g, jc.skin["C7"], jc.skin["suprasternale"], J["lumbar_spine"], J["thorax_spine"],
+                                 b["biacromial"])
     # head: height C1 -> skull top, width from the ears (auricle centroids about 10 mm outside
     # the skull, plus 6 mm scalp: assumed)
     s_head_h = _clamp(dist(J["head_spine"], jc.bony["skull_top"]) / dist(gj["head_spine"], gr["skull_top"]))
@@ -556,7 +574,11 @@ def bone_scales(jc: JointCentres, g: GenericSkeleton) -> dict[str, NDArray[np.fl
         s_foot = _clamp(b[f"foot_{s}"] / dist(gr[f"heel_{s}"], gr[f"toe_{s}"]))
         for body in (f"talus_{s}", f"calcn_{s}", f"toes_{s}"):
             out[body] = np.full(3, s_foot)
-        out[f"scapula_{s}"] = np.full(3, s_biac)
+        # the shoulder blade lies on the ribcage and takes the thorax' scale: bi-acromial
+        # across, the thorax height up (a uniform bi-acromial scale, the old rule, raised
+        # the acromions above the scaled thorax by (s_biac - s_thorax) x 0.1 m, 15-40 mm on
+        # Anny bodies, which the IK met by sliding the scapulae out and down the ellipsoid)
+        out[f"scapula_{s}"] = out["thorax"].copy()
         s_ew = _clamp(b[f"elbow_{s}"] / dist(gr[f"humeral_epicondyle_lat_{s}"], gr[f"humeral_epicondyle_med_{s}"]))
         out[f"humerus_{s}"] = np.array([s_ew, length(f"acromial_{s}", f"elbow_{s}"), s_ew])
         s_ww = _clamp(b[f"wrist_{s}"] / dist(gr[f"radial_styloid_{s}"], gr[f"ulnar_styloid_{s}"]))
@@ -585,8 +607,27 @@ def _scaled_motion(joint: JointMotion, r_pf: NDArray, s_parent: NDArray, s_body:
     if isinstance(joint, ConstantCurvatureJoint):
         return ConstantCurvatureJoint(joint.indices, joint.length if length is None else length)
     if isinstance(joint, EllipsoidJoint):
-        return EllipsoidJoint(joint.indices, joint.radii * s_parent, joint.frame, tuple(joint.signs))
+        return _scaled_ellipsoid(joint, s_parent)[0]
     raise ModelError(f"cannot scale a {type(joint).__name__}")
+
+
+def _scaled_ellipsoid(joint: EllipsoidJoint, s_parent: NDArray) -> tuple[EllipsoidJoint, NDArray[np.float64]]:
+    """The scapulothoracic joint on the parent's scaled thorax (its frame is the thorax'
+    frame): the ellipsoid scaled per axis, radii ``a S``, and the rest mobiliser frame turned
+    so that at ``q = 0`` the scapula sits at the scaled rest contact ``S p0``, where the scaled
+    thorax puts the generic contact ``p0``. The joint keeps ``M``'s z on the surface normal,
+    which at ``S p0`` is ``unit(n0 / S)``, not the generic ``n0``: without the turn the
+    scapula slid to the scaled surface's point with normal ``n0``, which lies out along the
+    most stretched axis by about ``S^2`` instead of ``S`` (on Anny bodies the thorax is scaled
+    ~1.15-1.35 in width and ~0.9-1.0 in height and depth: acromions 5-10 mm too lateral on
+    each side, the scapulae more abducted than the IK's neutral prior lets it undo).
+    Returns the joint and ``R``, the turn (thorax frame), which the child offset takes too so
+    that the scapula's rest orientation stays the generic one."""
+    s = np.asarray(s_parent, float)
+    n0 = joint.frame[:, 2]
+    n1 = _unit(n0 / s)
+    turn = rotation_between(n0, n1)
+    return EllipsoidJoint(joint.indices, joint.radii * s, turn @ joint.frame, tuple(joint.signs)), turn
 
 
 def _tree(base: KinematicTree, x_pf: list, x_cm: list, joints: list) -> KinematicTree:
@@ -612,6 +653,9 @@ def _scaled_tree(g: GenericSkeleton, scales: Mapping[str, NDArray]) -> Kinematic
         cm[:3, 3] = sb * cm[:3, 3]
         j = t.joints[i]
         length = j.length * scales[name][1] if isinstance(j, ConstantCurvatureJoint) else None
+        if isinstance(j, EllipsoidJoint) and p >= 0:  # the turned rest frame (:func:`_scaled_ellipsoid`)
+            turn = _scaled_ellipsoid(j, sp)[1]
+            cm[:3, :3] = cm[:3, :3] @ j.frame.T @ turn @ j.frame
         joints.append(j if p < 0 else _scaled_motion(j, t.parent_offsets[i][:3, :3], sp, sb, length))
         x_pf.append(pf)
         x_cm.append(cm)
@@ -866,5 +910,7 @@ def _subject_bsm(bsm: BsmModel, tree: KinematicTree, scales: Mapping[str, NDArra
     scap = {}
     for side, sj in bsm.scapulae.items():
         sc = scales["thorax"]
-        scap[side] = ScapulaJoint(sj.side, sj.centre * sc, sj.radii * sc, sj.contact * sc, sj.frame)
+        ej = tree.joints[tree.body_index(f"scapula_{side}")]
+        frame = ej.frame if isinstance(ej, EllipsoidJoint) else sj.frame  # turned (:func:`_scaled_ellipsoid`)
+        scap[side] = ScapulaJoint(sj.side, sj.centre * sc, sj.radii * sc, sj.contact * sc, frame)
     return BsmModel(bsm.source, tree, spine, scap, meshes, dict(bsm.rest_in_torso))

@@ -169,8 +169,11 @@ def test_rest_pose_ik_converges_to_a_minimum(rig):
     newton = torch.linalg.solve(hess, grad)
     assert float(grad.abs().max()) < 1e-6 and float(newton.abs().max()) < 1e-4, (grad, newton)
     assert torch.linalg.eigvalsh(hess).min() > 0  # a minimum, not a saddle
-    # below the former LBFGS solver's joint residual on this body (10.06 mm; now 9.42 mm)
-    assert sk.ik_residual_mm < 10.0
+    # about the former LBFGS solver's joint residual on this body (10.06 mm; 10.41 mm now):
+    # it was 9.42 mm while a uniform bi-acromial scale of the shoulder blades lifted their
+    # glenohumeral centres toward the skin acromions, which lie over the deltoid, lateral to
+    # the bone; scaled as the thorax they lie on, the scapulae near neutral fall ~10 mm short
+    assert sk.ik_residual_mm < 11.0
     # the thorax, the lumbar twist and the shoulder blades stay near neutral (without their
     # prior the minimum pitched the thorax to 45 deg and slid the scapulae to their limits)
     from engine.skeleton.bsm import POSE_DOF
@@ -178,6 +181,31 @@ def test_rest_pose_ik_converges_to_a_minimum(rig):
 
     neutral = [i for i, c in enumerate(POSE_DOF) if c.startswith(_IK_NEUTRAL)]
     assert np.abs(sk.q_rest[neutral]).max() < 0.2
+
+
+def test_scaled_scapulae_sit_where_the_scaled_thorax_puts_them():
+    """On a thorax scaled unevenly (wide, short, shallow) the shoulder blades, scaled as the
+    thorax, rest at q = 0 on the scaled ellipsoid at the scaled generic contact, unturned: the
+    acromions are the generic ones scaled per axis about the thorax (before, the ellipsoid
+    joint slid each scapula to the point with the generic normal, ~S^2 out along the width)."""
+    from engine.skeleton.bsm import POSE_DOF
+    from engine.skeleton.kinematics import fk
+    from engine.skeleton.placement import _scaled_tree, generic_skeleton
+
+    g = generic_skeleton()
+    s_thorax = np.array([0.9, 0.88, 1.3])
+    scales = {b: np.ones(3) for b in g.bsm.tree.body_names}
+    scales.update({"thorax": s_thorax, "scapula_r": s_thorax, "scapula_l": s_thorax})
+    q = torch.zeros(1, len(POSE_DOF) + 3, dtype=torch.float64)
+    res0, res = fk(g.bsm.tree, q), fk(_scaled_tree(g, scales), q)
+    t0, t1 = res0.body("thorax")[0].numpy(), res.body("thorax")[0].numpy()
+    for s in "rl":
+        body, p = g.bony[f"acromion_{s}"]
+        a0 = np.linalg.inv(t0) @ res0.body(body)[0].numpy() @ np.r_[p, 1.0]
+        a1 = np.linalg.inv(t1) @ res.body(body)[0].numpy() @ np.r_[scales[body] * p, 1.0]
+        np.testing.assert_allclose(a1[:3], s_thorax * a0[:3], atol=1e-9)
+        rel = np.linalg.inv(t1) @ res.body(body)[0].numpy()
+        np.testing.assert_allclose(rel[:3, :3], (np.linalg.inv(t0) @ res0.body(body)[0].numpy())[:3, :3], atol=1e-12)
 
 
 def test_rest_pose_is_independent_of_the_thread_count_and_stable_under_tiny_changes(anny):
