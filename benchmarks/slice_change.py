@@ -8,6 +8,8 @@ their redraws are coalesced until the changes pause for ``LAZY_RENDER_MS``, but 
 least every ``LAZY_RENDER_MAX_MS`` during a long scroll, inside the same event loop, so
 their cost is part of the steps during which they ran. Prints mean and p95 per orientation, the numpy compositing
 alone, and the time until every view has redrawn once. Target (DESIGN.md): 16 ms or less.
+``--compare`` measures each orientation first without the views' contiguous slice copies
+(:mod:`app.render.slice_cache`, the former behaviour), then with them, back to back.
 """
 from __future__ import annotations
 
@@ -56,6 +58,10 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--steps", type=int, default=150)
     ap.add_argument("--size", type=int, nargs=3, default=(300, 512, 512), metavar=("NZ", "NY", "NX"))
+    ap.add_argument("--compare", action="store_true",
+                    help="run every orientation twice in the same process: first without the "
+                         "contiguous slice copies (app.render.slice_cache; the baseline), then with them")
+    ap.add_argument("--repeat", type=int, default=1, help="measure each orientation (pair) this many times")
     args = ap.parse_args()
     from app.main import NO_DISPLAY_MESSAGE, create_application, has_display
 
@@ -98,8 +104,9 @@ def main() -> int:
           f"{LAZY_RENDER_3D_MS} ms, at least every {LAZY_RENDER_3D_MAX_MS} ms)")
     print(f"  OpenGL: {_gl_renderer(win.axial)}; load average {os.getloadavg()[0]:.2f} on "
           f"{os.cpu_count()} CPUs")
-    worst = 0.0
-    for view in win.slice_views:
+    worst: dict[bool, float] = {}
+
+    def measure(view, tag: str) -> float:
         settle()
         direction = 1
         times, comp, full = [], [], []
@@ -130,12 +137,35 @@ def main() -> int:
             upload.append((time.perf_counter() - t0) * 1e3)
         settle()
         a, c, f, u = np.array(times[5:]), np.array(comp), np.array(full), np.array(upload)
-        worst = max(worst, float(np.percentile(a, 95)))
         w, h = view.plane.size
-        print(f"  {view.orientation:9s} ({w}x{h} px): slice change mean {a.mean():6.2f} ms  p95 "
+        print(f"  {view.orientation:9s} ({w}x{h} px, {tag}): slice change mean {a.mean():6.2f} ms  p95 "
               f"{np.percentile(a, 95):6.2f} ms | compose {c.mean():5.2f} ms + upload/render "
               f"{u.mean():5.2f} ms | all 4 views redrawn {f.mean():6.2f} ms")
-    print(f"target 16 ms: {'met' if worst <= 16.0 else 'NOT met'} (worst p95 {worst:.1f} ms)")
+        return float(np.percentile(a, 95))
+
+    def use_cache(on: bool) -> str:
+        for v in win.slice_views:
+            v.slice_cache.max_bytes = sc_mod.MAX_BYTES if on else 0
+            v.slice_cache.drop()
+            v._recompose()  # starts the copies where they apply
+            v.request_render()
+        settle()
+        for v in win.slice_views:
+            v.slice_cache.wait()
+        return "slice copies" if on else "no slice copies"
+
+    import app.render.slice_cache as sc_mod
+
+    modes = [False, True] if args.compare else [True]
+    for _ in range(args.repeat):
+        for view in win.slice_views:
+            for mode in modes:
+                tag = use_cache(mode)
+                worst[mode] = max(worst.get(mode, 0.0), measure(view, tag))
+    for mode in modes:
+        w = worst[mode]
+        label = (" with slice copies" if mode else " without slice copies") if args.compare else ""
+        print(f"target 16 ms{label}: {'met' if w <= 16.0 else 'NOT met'} (worst p95 {w:.1f} ms)")
     print(f"  load average afterwards {os.getloadavg()[0]:.2f}")
     win.close()
     return 0

@@ -26,6 +26,7 @@ from vtkmodules.vtkRenderingCore import (vtkActor, vtkImageActor, vtkPolyDataMap
 from ..layers import ImageLayer, Layer
 from ..render.compose import ImagePlane, LabelPlane, colormap_lut, compose
 from ..render.planes import EDGE_LETTERS, SLICE_AXIS, Plane
+from ..render.slice_cache import SliceCache
 from ..scene import GridScene
 from .base import VtkView
 
@@ -62,6 +63,9 @@ class SliceView(VtkView):
         self._wheel_acc = 0
         self._show_crosshair = crosshair
         self._compose_pending = False
+        #: contiguous copies of the layers when this orientation's slices are strided in
+        #: memory (sagittal on an axial volume), made in the background
+        self.slice_cache = SliceCache(self.axis)
         self.setMinimumSize(120, 120)
 
         self.renderer = vtkRenderer()
@@ -124,6 +128,7 @@ class SliceView(VtkView):
         if self.scene is not None:
             self.scene.changed.disconnect(self._on_scene)
         self.scene = scene
+        self.slice_cache.drop()
         if scene is not None:
             scene.changed.connect(self._on_scene)
         self._refresh_all()
@@ -137,8 +142,14 @@ class SliceView(VtkView):
 
     def _on_scene(self, what: str, layer: Layer | None) -> None:
         if what == "reference":
+            self.slice_cache.drop()
             self._refresh_all()
             return
+        if layer is not None and self.scene is not None:
+            if what == "data":
+                self.slice_cache.edited(layer.uid, self.scene.last_box)
+            elif what == "layer" and self.scene.last_attribute == "data":
+                self.slice_cache.drop(layer.uid)  # replaced or resampled again
         lazy = False
         if what == "cursor":
             if self.scene is not None and self.scene.slice_index(self.axis) != self.index:
@@ -173,6 +184,7 @@ class SliceView(VtkView):
     def shutdown(self) -> None:
         if self.scene is not None:
             self.scene.changed.disconnect(self._on_scene)
+        self.slice_cache.drop()
         super().shutdown()
 
     def members(self) -> list[Layer]:
@@ -222,10 +234,12 @@ class SliceView(VtkView):
         self._compose_pending = False
         self.index = sc.slice_index(self.axis)
         planes: list[ImagePlane | LabelPlane] = []
-        for layer in self.members():
+        members = self.members()
+        self.slice_cache.keep(l.uid for l in members)
+        for layer in members:
             if not layer.visible or layer.opacity <= 0.0:
                 continue
-            data = pl.extract(sc.canonical(layer), self.index)
+            data = pl.extract(self.slice_cache.source(layer.uid, sc.canonical(layer)), self.index)
             if layer.kind == "image":
                 lo, hi = layer.limits  # type: ignore[attr-defined]
                 planes.append(ImagePlane(data, lo, hi, colormap_lut(layer.colormap), layer.opacity))  # type: ignore[attr-defined]

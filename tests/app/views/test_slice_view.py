@@ -38,3 +38,46 @@ def test_slice_changes_reuse_the_vtk_buffer_and_renders_coalesce(qtbot, volume_s
     assert not view.alive
     view.step(1)  # a dead view ignores changes instead of crashing
     view.repaint()
+
+
+def _composed_from_volume(view, scene, layers):
+    """The RGBA the view should hold, composed from slices of the volumes themselves."""
+    from app.render.compose import ImagePlane, LabelPlane, colormap_lut, compose
+
+    pl = scene.plane(view.orientation)
+    img, lab = layers
+    lo, hi = img.limits
+    planes = [ImagePlane(pl.extract(scene.canonical(img), view.index), lo, hi, colormap_lut(img.colormap), img.opacity),
+              LabelPlane(pl.extract(scene.canonical(lab), view.index), lab.colors(), lab.alphas())]
+    return compose(planes, np.empty_like(view._rgba))
+
+
+def test_sagittal_slices_come_from_a_contiguous_copy_that_follows_edits(qtbot, volume_study):
+    layers = LayerList([ImageLayer(volume_study.images[0]), LabelLayer(volume_study.labels[0])])
+    scene = GridScene(layers, "volume")
+    view = SliceView("sagittal", scene)
+    qtbot.addWidget(view)
+    view.resize(300, 300)
+    view.show()
+    qtbot.waitExposed(view)
+    view.slice_cache.wait()
+    assert all(view.slice_cache.ready(l.uid) for l in layers)
+    for n in (1, 1, -3):
+        view.step(n)
+        np.testing.assert_array_equal(view._rgba, _composed_from_volume(view, scene, layers))
+    # an edit on this slice, reported with its box (as the editor does): the copy follows
+    lab = layers[1]
+    zyx = scene.cursor.copy()
+    ijk = np.rint(scene.view.canonical_to_ijk(zyx, scene.shape)).astype(int)
+    box = tuple(slice(max(int(c) - 2, 0), int(c) + 3) for c in ijk[::-1])
+    lab.array[box] = 2
+    scene.data_changed(lab, box)
+    np.testing.assert_array_equal(view._rgba, _composed_from_volume(view, scene, layers))
+    view.step(1)
+    view.step(-1)
+    np.testing.assert_array_equal(view._rgba, _composed_from_volume(view, scene, layers))
+    # an edit anywhere (no box): the copy is dropped, slices still right
+    lab.array[...] = 0
+    scene.data_changed(lab, None)
+    np.testing.assert_array_equal(view._rgba, _composed_from_volume(view, scene, layers))
+    view.shutdown()
