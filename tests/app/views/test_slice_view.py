@@ -8,14 +8,20 @@ from app.scene import GridScene
 from app.views.slice_view import SliceView
 
 
-def test_slice_changes_reuse_the_vtk_buffer_and_renders_coalesce(qtbot, volume_study, ui):
-    layers = LayerList([ImageLayer(volume_study.images[0]), LabelLayer(volume_study.labels[0])])
+def shown_view(qtbot, study, orientation: str):
+    """A 300x300 slice view of the study's image and labels, shown: (layers, scene, view)."""
+    layers = LayerList([ImageLayer(study.images[0]), LabelLayer(study.labels[0])])
     scene = GridScene(layers, "volume")
-    view = SliceView("coronal", scene)
+    view = SliceView(orientation, scene)
     qtbot.addWidget(view)
     view.resize(300, 300)
     view.show()
     qtbot.waitExposed(view)
+    return layers, scene, view
+
+
+def test_slice_changes_reuse_the_vtk_buffer_and_renders_coalesce(qtbot, volume_study, ui):
+    layers, scene, view = shown_view(qtbot, volume_study, "coronal")
     qtbot.wait(10)
     array, buffer = view._vtk_array, view._rgba
     seen = set()
@@ -53,13 +59,7 @@ def _composed_from_volume(view, scene, layers):
 
 
 def test_sagittal_slices_come_from_a_contiguous_copy_that_follows_edits(qtbot, volume_study):
-    layers = LayerList([ImageLayer(volume_study.images[0]), LabelLayer(volume_study.labels[0])])
-    scene = GridScene(layers, "volume")
-    view = SliceView("sagittal", scene)
-    qtbot.addWidget(view)
-    view.resize(300, 300)
-    view.show()
-    qtbot.waitExposed(view)
+    layers, scene, view = shown_view(qtbot, volume_study, "sagittal")
     view.slice_cache.wait()
     assert all(view.slice_cache.ready(l.uid) for l in layers)
     for n in (1, 1, -3):
