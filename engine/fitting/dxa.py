@@ -45,7 +45,7 @@ from ..body.model import BodyModel, WorldTransform, cpu_fit_mode
 from .common import POSE_SIGMA, lying_pose, pose_sigma_native, shape_prior, vertex_normals
 from .silhouette import (agreement_map, boundary_pixels, iou, outside_distance, project,
                          project_np, rasterize, sample_map)
-from .store import read_fit_folder, write_fit_folder
+from .store import base_arrays, base_fields, base_params, read_fit_folder, write_fit_folder
 
 #: joints moved in the first (placement) stage
 STAGE1_JOINTS = ("pelvis", "shoulder.L", "shoulder.R", "elbow.L", "elbow.R", "hip.L", "hip.R")
@@ -114,22 +114,16 @@ class DxaFit:
 
     # -- persistence (params JSON + arrays NPZ + mesh PLY + metrics JSON) --------------------
     def save(self, folder: str | Path) -> None:
-        params = {"kind": "dxa", "model": self.model_name, "shape": self.shape,
-                  "transform": self.transform.to_dict(), "translation_mm": self.translation_mm.tolist(),
-                  "flagged": self.flagged, "reason": self.reason}
-        arrays = dict(pose=self.pose, vertices=self.vertices, joints=self.joints, faces=self.faces,
-                      history=np.asarray(self.history, float))
-        write_fit_folder(folder, params, arrays, {"body.ply": self.mesh()}, {"iou": self.iou, **self.metrics})
+        arrays = dict(base_arrays(self), history=np.asarray(self.history, float))
+        write_fit_folder(folder, base_params(self, "dxa"), arrays, {"body.ply": self.mesh()}, {"iou": self.iou, **self.metrics})
 
     @classmethod
     def load(cls, folder: str | Path) -> "DxaFit":
         params, arrays, metrics = read_fit_folder(folder, "the DXA fit")
         try:
             score = float(metrics.pop("iou"))
-            return cls(params["model"], {k: float(v) for k, v in params["shape"].items()}, arrays["pose"],
-                       np.asarray(params["translation_mm"], float), WorldTransform.from_dict(params["transform"]),
-                       arrays["vertices"], arrays["joints"], arrays["faces"].astype(np.int64), score,
-                       bool(params["flagged"]), str(params["reason"]), metrics, arrays["history"].tolist())
+            return cls(**base_fields(params, arrays), iou=score, flagged=bool(params["flagged"]),
+                       reason=str(params["reason"]), metrics=metrics, history=arrays["history"].tolist())
         except (KeyError, TypeError, ValueError) as exc:
             raise InputError(f"cannot read the DXA fit ({exc})", Path(folder)) from exc
 

@@ -46,7 +46,7 @@ from ..mesh import Mesh
 from ..body.model import BodyModel, WorldTransform, cpu_fit_mode
 from .common import lying_pose, shape_prior
 from .points import SurfaceTerms, distance_flag, free_form_fit, point_to_surface, surface_samples
-from .store import read_fit_folder, write_fit_folder
+from .store import base_arrays, base_fields, base_params, read_fit_folder, write_fit_folder
 
 #: +Y up, +Z front, +X the subject's left (SMPL, glTF, most graphics tools) -> LPS
 Y_UP_TO_LPS = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]])
@@ -117,12 +117,8 @@ class MeshFit:
         return Mesh(self.registered_vertices, self.faces, name=name)
 
     def save(self, folder: str | Path) -> None:
-        params = {"kind": "mesh", "model": self.model_name, "shape": self.shape,
-                  "transform": self.transform.to_dict(), "translation_mm": self.translation_mm.tolist(),
-                  "flagged": self.flagged, "reason": self.reason,
-                  "input_transform": self.input_transform.to_dict()}
-        arrays = dict(pose=self.pose, vertices=self.vertices, registered_vertices=self.registered_vertices,
-                      joints=self.joints, faces=self.faces)
+        params = dict(base_params(self, "mesh"), input_transform=self.input_transform.to_dict())
+        arrays = dict(base_arrays(self), registered_vertices=self.registered_vertices)
         write_fit_folder(folder, params, arrays,
                          {"body.ply": self.mesh(), "registered.ply": self.registered_mesh()}, self.metrics)
 
@@ -130,11 +126,9 @@ class MeshFit:
     def load(cls, folder: str | Path) -> "MeshFit":
         params, a, metrics = read_fit_folder(folder, "the mesh fit")
         try:
-            return cls(params["model"], {k: float(v) for k, v in params["shape"].items()}, a["pose"],
-                       np.asarray(params["translation_mm"], float), WorldTransform.from_dict(params["transform"]),
-                       a["vertices"], a["registered_vertices"], a["joints"], a["faces"].astype(np.int64),
-                       bool(params["flagged"]), str(params["reason"]), metrics,
-                       WorldTransform.from_dict(params["input_transform"]))
+            return cls(**base_fields(params, a), registered_vertices=a["registered_vertices"],
+                       flagged=bool(params["flagged"]), reason=str(params["reason"]), metrics=metrics,
+                       input_transform=WorldTransform.from_dict(params["input_transform"]))
         except (KeyError, TypeError, ValueError) as exc:
             raise InputError(f"cannot read the mesh fit ({exc})", Path(folder)) from exc
 

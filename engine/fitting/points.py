@@ -37,7 +37,7 @@ from ..jobs import CancelToken, Job, Progress, no_progress
 from ..mesh import Mesh
 from ..body.model import BodyModel, WorldTransform, cpu_fit_mode
 from .common import POSE_SIGMA, lying_pose, pose_sigma_native, shape_prior, vertex_normals, volume_torch
-from .store import read_fit_folder, write_fit_folder
+from .store import base_arrays, base_fields, base_params, read_fit_folder, write_fit_folder
 
 
 @dataclass
@@ -102,22 +102,16 @@ class PointFit:
         return Mesh(self.tight_vertices, self.faces, name=name)
 
     def save(self, folder: str | Path) -> None:
-        params = {"kind": "points", "model": self.model_name, "shape": self.shape,
-                  "transform": self.transform.to_dict(), "translation_mm": self.translation_mm.tolist(),
-                  "flagged": self.flagged, "reason": self.reason}
-        arrays = dict(pose=self.pose, vertices=self.vertices, tight_vertices=self.tight_vertices,
-                      joints=self.joints, faces=self.faces)
-        write_fit_folder(folder, params, arrays, {"body.ply": self.mesh(), "skin_tight.ply": self.tight_mesh()},
+        arrays = dict(base_arrays(self), tight_vertices=self.tight_vertices)
+        write_fit_folder(folder, base_params(self, "points"), arrays, {"body.ply": self.mesh(), "skin_tight.ply": self.tight_mesh()},
                          self.metrics)
 
     @classmethod
     def load(cls, folder: str | Path) -> "PointFit":
         params, a, metrics = read_fit_folder(folder, "the point-cloud fit")
         try:
-            return cls(params["model"], {k: float(v) for k, v in params["shape"].items()}, a["pose"],
-                       np.asarray(params["translation_mm"], float), WorldTransform.from_dict(params["transform"]),
-                       a["vertices"], a["tight_vertices"], a["joints"], a["faces"].astype(np.int64), metrics,
-                       bool(params.get("flagged", False)), str(params.get("reason", "")))
+            return cls(**base_fields(params, a), tight_vertices=a["tight_vertices"], metrics=metrics,
+                       flagged=bool(params.get("flagged", False)), reason=str(params.get("reason", "")))
         except (KeyError, TypeError, ValueError) as exc:
             raise InputError(f"cannot read the point-cloud fit ({exc})", Path(folder)) from exc
 

@@ -61,6 +61,28 @@ def write_fit_folder(folder: str | Path, params: dict[str, Any], arrays: dict[st
     return folder
 
 
+def base_params(fit: Any, kind: str) -> dict[str, Any]:
+    """The ``fit.json`` entries every body fit has (:class:`BodyFit`), under ``kind``."""
+    return {"kind": kind, "model": fit.model_name, "shape": fit.shape, "transform": fit.transform.to_dict(),
+            "translation_mm": fit.translation_mm.tolist(), "flagged": fit.flagged, "reason": fit.reason}
+
+
+def base_arrays(fit: Any) -> dict[str, NDArray]:
+    """The ``fit.npz`` arrays every body fit has: pose, vertices, joints, faces."""
+    return dict(pose=fit.pose, vertices=fit.vertices, joints=fit.joints, faces=fit.faces)
+
+
+def base_fields(params: dict[str, Any], arrays: dict[str, NDArray]) -> dict[str, Any]:
+    """Keyword arguments of a fit's constructor read back from :func:`base_params` /
+    :func:`base_arrays` (``flagged`` / ``reason`` are left to each kind)."""
+    from ..body.model import WorldTransform
+
+    return dict(model_name=params["model"], shape={k: float(v) for k, v in params["shape"].items()},
+                pose=arrays["pose"], translation_mm=np.asarray(params["translation_mm"], float),
+                transform=WorldTransform.from_dict(params["transform"]), vertices=arrays["vertices"],
+                joints=arrays["joints"], faces=arrays["faces"].astype(np.int64))
+
+
 def read_fit_folder(folder: str | Path, what: str) -> tuple[dict[str, Any], dict[str, NDArray], dict[str, Any]]:
     """(params, arrays, metrics) of a fit folder; :class:`InputError` naming ``what`` (e.g.
     "the DXA fit") and the folder when a file is missing or unreadable."""
