@@ -27,7 +27,7 @@ def _emit(args: argparse.Namespace, obj: dict[str, Any], text: Callable[[dict[st
 
 
 def _json_default(o: Any) -> Any:
-    from engine.study import _json_default as study_default
+    from engine.study import json_default as study_default
 
     return study_default(o)
 

@@ -109,7 +109,7 @@ class Study:
             "provenance": self.provenance,
         }
         path = root / MANIFEST
-        write_text_atomic(path, json.dumps(manifest, indent=2, default=_json_default))
+        write_text_atomic(path, json.dumps(manifest, indent=2, default=json_default))
         self.root = root
         return path
 
@@ -173,7 +173,8 @@ def _slug(name: str) -> str:
     return s or "item"
 
 
-def _json_default(o: Any) -> Any:
+def json_default(o: Any) -> Any:
+    """``json.dumps`` default for numpy scalars and arrays and paths."""
     import numpy as np
 
     if isinstance(o, np.generic):

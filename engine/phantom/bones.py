@@ -295,31 +295,12 @@ _LENGTH_SEGMENTS = {
 
 def _ansur_bony(sex: str) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """(X (n, 3) = 1, stature mm, weight kg; Y (n, 6) bony quantities mm) of one ANSUR table."""
-    import csv
+    from ..skeleton.data import ansur_columns
 
-    from ..skeleton.data import ansur_csv_path
-
-    path = ansur_csv_path(sex)
-    cols = {"stature": "stature", "weight": "weightkg", "troch": "trochanterionheight",
-            "fem_epi": "lateralfemoralepicondyleheight", "tib": "tibialheight",
-            "mall": "lateralmalleolusheight", "humerus": "acromionradialelength",
-            "forearm": "radialestylionlength", "biacromial": "biacromialbreadth", "bicristal": "bicristalbreadth"}
-    try:
-        with open(path, newline="", encoding="latin-1") as fh:
-            rows = list(csv.reader(fh))
-    except OSError as e:
-        raise ModelError(f"cannot read the ANSUR II table {path}: {e}") from e
-    header = [h.strip().lower() for h in rows[0]]
-    try:
-        idx = {k: header.index(c) for k, c in cols.items()}
-    except ValueError as e:
-        raise ModelError(f"ANSUR II table {path} lacks a column ({e})") from e
-    data = []
-    for r in rows[1:]:
-        try:
-            data.append([float(r[idx[k]]) for k in cols])
-        except (ValueError, IndexError):
-            continue
+    cols = ("stature", "weightkg", "trochanterionheight", "lateralfemoralepicondyleheight", "tibialheight",
+            "lateralmalleolusheight", "acromionradialelength", "radialestylionlength", "biacromialbreadth",
+            "bicristalbreadth")
+    _, data = ansur_columns(sex, cols)
     a = np.array(data)
     x = np.c_[np.ones(len(a)), a[:, 0], a[:, 1] / 10.0]  # weight in 0.1 kg
     y = np.stack([a[:, 2] - a[:, 3], a[:, 4] - a[:, 5], a[:, 6], a[:, 7], a[:, 8], a[:, 9]], 1)

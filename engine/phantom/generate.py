@@ -53,7 +53,7 @@ from ..image import Image
 from ..jobs import CancelToken, Progress, no_progress
 from ..labels import LabelMap, LabelTable
 from ..mesh import Mesh
-from ..study import Study
+from ..study import Study, json_default
 from . import voxelize as vx
 from .render_dxa import MINERAL_DENSITY, SOFT_DENSITY, dual_energy
 from .render_mri import NOISE_SIGMA, bias_field, rician, t1_signal, to_int16
@@ -438,7 +438,7 @@ def write_phantom(data: PhantomData, folder: str | Path,
         "joints_free_mm": {k: np.asarray(v).tolist() for k, v in free.joints.items()},
         "bone_names": [b.name for b in free.bones], "skeleton": data.skeleton, "provenance": data.provenance,
         "deurenberg_body_fat_percent": deurenberg(s.bmi, s.age_years, s.sex)}
-    write_text_atomic(truth / "phantom.json", json.dumps(manifest, indent=2, default=_json))
+    write_text_atomic(truth / "phantom.json", json.dumps(manifest, indent=2, default=json_default))
     study = Study(name=f"Intus phantom (seed {s.seed}, subject {s.index})", images=[data.mri],
                   labels=[data.labels, data.dxa_masks], meshes=study_meshes, dxa=data.dxa, files=files,
                   provenance={**data.provenance, "subject": s.to_dict()})
@@ -455,16 +455,6 @@ def _savez(path: Path, arrays: dict[str, NDArray]) -> None:
 def deurenberg(bmi: float, age: float, sex: str) -> float:
     """Body-fat percentage predicted by Deurenberg et al. (1991): 1.2 BMI + 0.23 age - 10.8 male - 5.4."""
     return 1.2 * bmi + 0.23 * age - 10.8 * (1.0 if sex == "M" else 0.0) - 5.4
-
-
-def _json(o: Any) -> Any:
-    if isinstance(o, np.generic):
-        return o.item()
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    if isinstance(o, Path):
-        return str(o)
-    raise TypeError(f"not JSON serialisable: {type(o).__name__}")
 
 
 def generate(out_dir: str | Path, seed: int, sex: str | None = None, count: int = 1,

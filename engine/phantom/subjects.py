@@ -24,7 +24,6 @@ deterministic for a given seed.
 """
 from __future__ import annotations
 
-import csv
 import math
 from dataclasses import asdict, dataclass, field
 from functools import lru_cache
@@ -75,31 +74,14 @@ def normalise_sex(sex: str | None) -> str | None:
 @lru_cache(maxsize=2)
 def ansur_table(sex: str) -> AnsurTable:
     """The ANSUR II table of ``sex`` (``'F'`` / ``'M'``), read once."""
-    from ..skeleton.data import ansur_csv_path
+    from ..skeleton.data import ansur_columns
 
     s = normalise_sex(sex)
-    path = ansur_csv_path(s or "")
-    try:
-        with open(path, newline="", encoding="latin-1") as fh:
-            rows = list(csv.reader(fh))
-    except OSError as e:
-        raise ModelError(f"cannot read the ANSUR II table {path}: {e}") from e
-    header = [h.strip().lower() for h in rows[0]]
-    try:
-        c_id, c_age = header.index("subjectid"), header.index("age")
-        c_st, c_w = header.index("stature"), header.index("weightkg")
-    except ValueError as e:
-        raise ModelError(f"ANSUR II table {path} lacks a column ({e})") from e
-    out = []
-    for r in rows[1:]:
-        try:
-            out.append((int(r[c_id]), float(r[c_age]), float(r[c_st]), float(r[c_w]) / 10.0))
-        except (ValueError, IndexError):
-            continue  # a blank or malformed line
+    path, out = ansur_columns(s or "", ("subjectid", "age", "stature", "weightkg"))
     if len(out) < 100:
         raise ModelError(f"ANSUR II table {path} has only {len(out)} readable rows")
     a = np.array(out, dtype=np.float64)
-    return AnsurTable(s or "", a[:, 0].astype(np.int64), a[:, 1], a[:, 2], a[:, 3])
+    return AnsurTable(s or "", a[:, 0].astype(np.int64), a[:, 1], a[:, 2], a[:, 3] / 10.0)  # weight in 0.1 kg
 
 
 @dataclass(frozen=True)

@@ -12,6 +12,7 @@ from __future__ import annotations
 import importlib.util
 from functools import lru_cache
 from pathlib import Path
+from typing import Sequence
 
 from ..errors import ModelError
 
@@ -48,6 +49,32 @@ def ansur_csv_path(sex: str) -> Path:
     if not p.is_file():
         raise ModelError(f"ANSUR II table {p.name} is missing from {p.parent}")
     return p
+
+
+def ansur_columns(sex: str, columns: Sequence[str]) -> tuple[Path, list[list[float]]]:
+    """The ANSUR II table of ``sex``: (its path, per subject the values of ``columns``, lower
+    case ANSUR names, in that order; rows with a blank or malformed value are skipped).
+    ``ModelError`` naming the file when it cannot be read or lacks a column."""
+    import csv
+
+    path = ansur_csv_path(sex)
+    try:
+        with open(path, newline="", encoding="latin-1") as fh:
+            rows = list(csv.reader(fh))
+    except OSError as e:
+        raise ModelError(f"cannot read the ANSUR II table {path}: {e}") from e
+    header = [h.strip().lower() for h in rows[0]]
+    try:
+        idx = [header.index(c) for c in columns]
+    except ValueError as e:
+        raise ModelError(f"ANSUR II table {path} lacks a column ({e})") from e
+    out = []
+    for r in rows[1:]:
+        try:
+            out.append([float(r[i]) for i in idx])
+        except (ValueError, IndexError):
+            continue  # a blank or malformed line
+    return path, out
 
 
 def ansur_metrics_path() -> Path:
