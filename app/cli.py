@@ -27,26 +27,26 @@ def _emit(args: argparse.Namespace, obj: dict[str, Any], text: Callable[[dict[st
 
 
 def _json_default(o: Any) -> Any:
-    from engine.study import json_default as study_default
+    from intus.engine.study import json_default as study_default
 
     return study_default(o)
 
 
 def _progress(args: argparse.Namespace, title: str):
-    from engine.jobs import TextProgressBar
+    from intus.engine.jobs import TextProgressBar
 
     return None if getattr(args, "quiet", False) else TextProgressBar(title)
 
 
 # -- verbs --------------------------------------------------------------------------------
 def cmd_gui(args: argparse.Namespace) -> int:
-    from app.main import run_gui
+    from intus.app.main import run_gui
 
     return run_gui(args.path)
 
 
 def cmd_info(args: argparse.Namespace) -> int:
-    from engine.io import info
+    from intus.engine.io import info
 
     spacing = tuple(args.spacing) if args.spacing else None
     out = info(args.path, series_uid=args.series, spacing=spacing)
@@ -71,16 +71,16 @@ def _info_text(d: dict[str, Any]) -> str:
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
-    from engine.jobs import CancelToken, Progress
+    from intus.engine.jobs import CancelToken, Progress
 
     out = Path(args.out)
     progress, cancel = Progress(_progress(args, "demo")), CancelToken()
     if args.analytic:
-        from engine.demo import make_demo_study
+        from intus.engine.demo import make_demo_study
 
         study = make_demo_study(out, seed=args.seed, progress=progress, cancel=cancel)
     else:
-        from engine.phantom.generate import make_phantom_study
+        from intus.engine.phantom.generate import make_phantom_study
 
         study = make_phantom_study(out, seed=args.seed, progress=progress, cancel=cancel)
     result = {
@@ -98,8 +98,8 @@ def cmd_demo(args: argparse.Namespace) -> int:
 
 
 def cmd_fit(args: argparse.Namespace) -> int:
-    from engine.fitting.run import fit_input
-    from engine.jobs import CancelToken, Progress
+    from intus.engine.fitting.run import fit_input
+    from intus.engine.jobs import CancelToken, Progress
 
     result = fit_input(args.path, kind=args.kind, progress=Progress(_progress(args, "fit")), cancel=CancelToken())
     result.save(Path(args.out))
@@ -110,8 +110,8 @@ def cmd_fit(args: argparse.Namespace) -> int:
 
 
 def cmd_predict(args: argparse.Namespace) -> int:
-    from engine.errors import InputError
-    from engine.predictors import discover, export_prediction
+    from intus.engine.errors import InputError
+    from intus.engine.predictors import discover, export_prediction
 
     registry = discover()
     predictor = registry.get(args.name)
@@ -130,8 +130,8 @@ def cmd_predict(args: argparse.Namespace) -> int:
 
 
 def cmd_phantom(args: argparse.Namespace) -> int:
-    from engine.jobs import CancelToken, Progress
-    from engine.phantom.generate import generate
+    from intus.engine.jobs import CancelToken, Progress
+    from intus.engine.phantom.generate import generate
 
     studies = generate(Path(args.out), seed=args.seed, sex=args.sex, count=args.count,
                        progress=Progress(_progress(args, "phantom")), cancel=CancelToken())
@@ -145,12 +145,12 @@ def cmd_phantom(args: argparse.Namespace) -> int:
 
 
 def cmd_segment(args: argparse.Namespace) -> int:
-    from engine.errors import InputError
-    from engine.io import open_path
-    from engine.io.labels import write_labels_any
-    from engine.jobs import CancelToken, Progress
-    from engine.segmentation import METHODS, default_method, segment
-    from engine.stats import label_stats, to_dicts
+    from intus.engine.errors import InputError
+    from intus.engine.io import open_path
+    from intus.engine.io.labels import write_labels_any
+    from intus.engine.jobs import CancelToken, Progress
+    from intus.engine.segmentation import METHODS, default_method, segment
+    from intus.engine.stats import label_stats, to_dicts
 
     params: dict[str, Any] = {}
     for item in args.param or []:
@@ -266,7 +266,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
                         format="%(levelname)s %(name)s: %(message)s", stream=sys.stderr)
-    from engine.errors import IntusError
+    from intus.engine.errors import IntusError
 
     try:
         return int(args.func(args) or 0)

@@ -5,8 +5,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from engine.jobs import CancelToken, Progress, no_progress
-from engine.study import Study
+from intus.engine.jobs import CancelToken, Progress, no_progress
+from intus.engine.study import Study
 
 from .layers import ImageLayer, LabelLayer, Layer, LayerList, MeshLayer, layers_from_study
 from .scene import GridScene

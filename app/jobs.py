@@ -14,8 +14,8 @@ from typing import Any, Callable
 
 from PySide6.QtCore import QObject, QRunnable, QThreadPool, Signal, Slot
 
-from engine.errors import JobCancelled
-from engine.jobs import Job
+from intus.engine.errors import JobCancelled
+from intus.engine.jobs import Job
 
 log = logging.getLogger(__name__)
 

@@ -16,12 +16,12 @@ from typing import Any, Callable, Iterator
 import numpy as np
 from numpy.typing import NDArray
 
-from engine.dxa import DxaScan
-from engine.geometry import Geometry
-from engine.image import Image
-from engine.labels import LabelMap, LabelTable
-from engine.mesh import Mesh
-from engine.study import Study
+from intus.engine.dxa import DxaScan
+from intus.engine.geometry import Geometry
+from intus.engine.image import Image
+from intus.engine.labels import LabelMap, LabelTable
+from intus.engine.mesh import Mesh
+from intus.engine.study import Study
 
 log = logging.getLogger(__name__)
 

@@ -11,8 +11,8 @@ from PySide6.QtGui import QAction, QKeySequence
 from PySide6.QtWidgets import (QComboBox, QFileDialog, QGridLayout, QInputDialog, QLabel, QMainWindow,
                                QMessageBox, QProgressBar, QPushButton, QTabWidget, QToolBar, QWidget)
 
-from engine.errors import InputError, IntusError, JobCancelled, ModelError
-from engine.jobs import Job
+from intus.engine.errors import InputError, IntusError, JobCancelled, ModelError
+from intus.engine.jobs import Job
 
 from .document import Document, available_inputs, build_document
 from .editor import segment_menu
@@ -113,7 +113,7 @@ class MainWindow(QMainWindow):
         self.resizeDocks([self.log_panel], [130], Qt.Vertical)
 
     def _build_editor(self, recovery_dir: str | Path | None, autosave_s: float | None) -> None:
-        from engine.paths import recovery_dir as default_recovery_dir
+        from intus.engine.paths import recovery_dir as default_recovery_dir
 
         if autosave_s is None:
             try:
@@ -394,7 +394,7 @@ class MainWindow(QMainWindow):
 
     def open_path(self, path: str | Path, series_uid: str | None = None) -> JobHandle | None:
         """Open ``path`` in a job (a DICOM folder with several series asks which one)."""
-        from engine.study import is_study_folder
+        from intus.engine.study import is_study_folder
 
         p = Path(path)
         if series_uid is None and p.is_dir() and not is_study_folder(p):
@@ -403,7 +403,7 @@ class MainWindow(QMainWindow):
 
     def _start_load(self, p: Path, series_uid: str | None) -> JobHandle:
         def fn(progress, cancel):
-            from engine.io import open_path
+            from intus.engine.io import open_path
 
             st = open_path(p, series_uid=series_uid, progress=progress.sub(0.0, 0.8), cancel=cancel)
             if st.is_empty:
@@ -420,7 +420,7 @@ class MainWindow(QMainWindow):
     def _scan_then_open(self, p: Path) -> JobHandle:
         def fn(progress, cancel):
             try:
-                from engine.io import dicom
+                from intus.engine.io import dicom
             except ImportError as e:
                 raise InputError(f"DICOM folders cannot be read in this installation ({e})", p) from e
             return [s.summary() for s in dicom.scan(p, progress=progress, cancel=cancel)]
@@ -453,7 +453,7 @@ class MainWindow(QMainWindow):
 
         def fn(progress, cancel):
             try:
-                from engine.demo import make_demo_study
+                from intus.engine.demo import make_demo_study
             except ImportError as e:
                 raise ModelError(f"the demo study generator is not available ({e})") from e
             st = make_demo_study(out, seed=0, progress=progress.sub(0.0, 0.9), cancel=cancel)
@@ -493,7 +493,7 @@ class MainWindow(QMainWindow):
     @property
     def registry(self):
         if self._registry is None:
-            from engine.predictors import discover
+            from intus.engine.predictors import discover
 
             self._registry = discover()
         return self._registry

@@ -14,8 +14,8 @@ from typing import Callable
 import numpy as np
 from numpy.typing import NDArray
 
-from engine.geometry import CanonicalView, Geometry, canonical_view
-from engine.resample import resample_to_grid
+from intus.engine.geometry import CanonicalView, Geometry, canonical_view
+from intus.engine.resample import resample_to_grid
 
 from .layers import Layer, LayerList, Signal
 from .render.planes import Plane

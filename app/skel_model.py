@@ -15,8 +15,8 @@ from PySide6.QtCore import QObject, Signal
 from PySide6.QtGui import QAction
 from PySide6.QtWidgets import QFileDialog
 
-from engine.errors import InputError, ModelError
-from engine.jobs import Job
+from intus.engine.errors import InputError, ModelError
+from intus.engine.jobs import Job
 
 log = logging.getLogger(__name__)
 
@@ -30,7 +30,7 @@ MENU_PATH = "Predictors > SKEL model file…"
 
 
 def install_hint() -> str:
-    from plugins.skel.published import INSTALL_HINT
+    from intus.plugins.skel.published import INSTALL_HINT
 
     return INSTALL_HINT
 
@@ -106,7 +106,7 @@ class SkelModelChoice(QObject):
         p = Path(path).expanduser().absolute()
 
         def fn(progress, cancel):
-            from plugins.skel.published import validate_pickle
+            from intus.plugins.skel.published import validate_pickle
 
             progress(0.1, f"reading {p.name}")
             validate_pickle(p)

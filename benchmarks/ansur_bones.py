@@ -68,7 +68,7 @@ def ansur_inputs(row: dict) -> dict[str, float]:
 
 
 def load_ansur() -> list[dict]:
-    from engine.skeleton.data import ansur_csv_path
+    from intus.engine.skeleton.data import ansur_csv_path
 
     rows = []
     for sex in ("M", "F"):
@@ -84,7 +84,7 @@ def body_measurements(model, phen: dict[str, float]) -> tuple[dict[str, float], 
     """ANSUR-named measurements of an Anny body (rest pose), its zero-pose vertices (mm) and joints."""
     import torch
 
-    from engine.body.measure import circumference, measure_model
+    from intus.engine.body.measure import circumference, measure_model
 
     shape = model.shape_from_dict(phen)
     m = measure_model(model, shape)
@@ -181,11 +181,11 @@ def main(argv: list[str] | None = None) -> int:
     os.environ.setdefault("INTUS_ANNY_CACHE_DIR", str(Path.home() / ".cache" / "intus" / "anny"))
     import torch
 
-    from engine.body.anny_model import anny_age_from_years, anny_model
-    from engine.body.model import cpu_fit_mode
-    from engine.paths import cache_dir
-    from engine.skeleton.landmarks import anny_landmarks
-    from engine.skeleton.placement import generic_skeleton, place_skeleton
+    from intus.engine.body.anny_model import anny_age_from_years, anny_model
+    from intus.engine.body.model import cpu_fit_mode
+    from intus.engine.paths import cache_dir
+    from intus.engine.skeleton.landmarks import anny_landmarks
+    from intus.engine.skeleton.placement import generic_skeleton, place_skeleton
 
     t_start = time.perf_counter()
     rows = load_ansur()

@@ -26,12 +26,12 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import torch  # noqa: E402
 
-from engine.body.anny_model import anny_model  # noqa: E402
-from engine.body.model import cpu_fit_mode  # noqa: E402
-from engine.dxa import coronal_geometry  # noqa: E402
-from engine.fitting.dxa import fit_dxa, lying_pose  # noqa: E402
-from engine.fitting.points import fit_points, surface_samples  # noqa: E402
-from engine.fitting.silhouette import silhouette  # noqa: E402
+from intus.engine.body.anny_model import anny_model  # noqa: E402
+from intus.engine.body.model import cpu_fit_mode  # noqa: E402
+from intus.engine.dxa import coronal_geometry  # noqa: E402
+from intus.engine.fitting.dxa import fit_dxa, lying_pose  # noqa: E402
+from intus.engine.fitting.points import fit_points, surface_samples  # noqa: E402
+from intus.engine.fitting.silhouette import silhouette  # noqa: E402
 
 
 def best(fn, repeat: int) -> float:

@@ -18,9 +18,9 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from engine.editing import Autosaver, SegmentEditor  # noqa: E402
-from engine.geometry import Geometry  # noqa: E402
-from engine.labels import LabelMap, LabelTable  # noqa: E402
+from intus.engine.editing import Autosaver, SegmentEditor  # noqa: E402
+from intus.engine.geometry import Geometry  # noqa: E402
+from intus.engine.labels import LabelMap, LabelTable  # noqa: E402
 
 SHAPE = (300, 512, 512)  # k, j, i
 SPACING = (0.9, 0.9, 2.0)  # mm along i, j, k

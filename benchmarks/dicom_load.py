@@ -29,10 +29,10 @@ ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
-from engine.geometry import Geometry  # noqa: E402
-from engine.image import Image  # noqa: E402
-from engine.io import dicom  # noqa: E402
-from engine.io.dicom_write import write_series  # noqa: E402
+from intus.engine.geometry import Geometry  # noqa: E402
+from intus.engine.image import Image  # noqa: E402
+from intus.engine.io import dicom  # noqa: E402
+from intus.engine.io.dicom_write import write_series  # noqa: E402
 
 
 def make_series(folder: Path, shape: tuple[int, int, int]) -> list[Path]:

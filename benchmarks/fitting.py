@@ -27,10 +27,10 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import torch  # noqa: E402
 
-from engine.body.anny_model import anny_model  # noqa: E402
-from engine.demo import simulate  # noqa: E402
-from engine.fitting.run import fit_input  # noqa: E402
-from engine.mesh import Mesh  # noqa: E402
+from intus.engine.body.anny_model import anny_model  # noqa: E402
+from intus.engine.demo import simulate  # noqa: E402
+from intus.engine.fitting.run import fit_input  # noqa: E402
+from intus.engine.mesh import Mesh  # noqa: E402
 
 
 def best(fn, repeat: int) -> tuple[float, object]:

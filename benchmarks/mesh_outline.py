@@ -21,8 +21,8 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from engine.dxa import coronal_geometry  # noqa: E402
-from engine.mesh_slicing import MeshSlicer, plane_segments, projected_outline  # noqa: E402
+from intus.engine.dxa import coronal_geometry  # noqa: E402
+from intus.engine.mesh_slicing import MeshSlicer, plane_segments, projected_outline  # noqa: E402
 
 
 def body_like(subdivisions: int) -> tuple[np.ndarray, np.ndarray]:

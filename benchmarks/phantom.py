@@ -21,7 +21,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from engine.phantom.generate import deurenberg, simulate_phantom, write_phantom  # noqa: E402
+from intus.engine.phantom.generate import deurenberg, simulate_phantom, write_phantom  # noqa: E402
 
 #: progress messages that end a stage -> the stage's name
 STAGES = {"phenotype fitted": "fit", "tissues ready": "tissues", "bones placed": "bones",

@@ -19,9 +19,9 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from engine.io.nifti import read_labels  # noqa: E402
-from engine.segmentation import MriSegParams, dxa_masks, segment_mri  # noqa: E402
-from engine.study import Study  # noqa: E402
+from intus.engine.io.nifti import read_labels  # noqa: E402
+from intus.engine.segmentation import MriSegParams, dxa_masks, segment_mri  # noqa: E402
+from intus.engine.study import Study  # noqa: E402
 
 
 def _dice(a: np.ndarray, b: np.ndarray) -> float:
@@ -47,7 +47,7 @@ def main(argv: list[str] | None = None) -> int:
     with tempfile.TemporaryDirectory() as tmp:
         folder = args.study
         if folder is None:
-            from engine.demo import make_demo_study
+            from intus.engine.demo import make_demo_study
 
             folder = Path(tmp) / "demo"
             t = time.perf_counter()

@@ -51,9 +51,9 @@ def main(argv: list[str] | None = None) -> int:
     os.environ.setdefault("INTUS_ANNY_CACHE_DIR", str(Path.home() / ".cache" / "intus" / "anny"))
     import torch
 
-    from engine.body.anny_model import anny_model
-    from engine.skeleton.fit import COORDS, FitOptions, fit_sequence, fit_to_mesh
-    from engine.skeleton.rig import build_rig
+    from intus.engine.body.anny_model import anny_model
+    from intus.engine.skeleton.fit import COORDS, FitOptions, fit_sequence, fit_to_mesh
+    from intus.engine.skeleton.rig import build_rig
 
     model = anny_model()
     t0 = time.perf_counter()

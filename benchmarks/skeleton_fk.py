@@ -19,9 +19,9 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from engine.skeleton.bsm import default_bsm  # noqa: E402
-from engine.skeleton.data import load_rajagopal  # noqa: E402
-from engine.skeleton.kinematics import as_tree, fk  # noqa: E402
+from intus.engine.skeleton.bsm import default_bsm  # noqa: E402
+from intus.engine.skeleton.data import load_rajagopal  # noqa: E402
+from intus.engine.skeleton.kinematics import as_tree, fk  # noqa: E402
 
 
 def _best_ms(fn, repeat: int) -> float:

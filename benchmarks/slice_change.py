@@ -25,10 +25,10 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 
 def make_study(nz: int = 300, ny: int = 512, nx: int = 512):
-    from engine.geometry import Geometry
-    from engine.image import Image
-    from engine.labels import LabelMap, LabelTable
-    from engine.study import Study
+    from intus.engine.geometry import Geometry
+    from intus.engine.image import Image
+    from intus.engine.labels import LabelMap, LabelTable
+    from intus.engine.study import Study
 
     g = Geometry(origin=(-200.0, -200.0, 0.0), spacing=(0.8, 0.8, 2.0))
     z = np.linspace(-1, 1, nz, dtype=np.float32)[:, None, None]
@@ -63,15 +63,15 @@ def main() -> int:
                          "contiguous slice copies (app.render.slice_cache; the baseline), then with them")
     ap.add_argument("--repeat", type=int, default=1, help="measure each orientation (pair) this many times")
     args = ap.parse_args()
-    from app.main import NO_DISPLAY_MESSAGE, create_application, has_display
+    from intus.app.main import NO_DISPLAY_MESSAGE, create_application, has_display
 
     if not has_display():
         sys.stderr.write(NO_DISPLAY_MESSAGE.replace("make run", "python benchmarks/slice_change.py"))
         return 2
     from PySide6.QtCore import QSettings
 
-    from app.main_window import MainWindow
-    from engine.predictors import Registry
+    from intus.app.main_window import MainWindow
+    from intus.engine.predictors import Registry
 
     app = create_application()
     t = time.perf_counter()
@@ -95,7 +95,7 @@ def main() -> int:
             app.processEvents()
         return (time.perf_counter() - t0) * 1e3
 
-    from app.views.base import LAZY_RENDER_3D_MAX_MS, LAZY_RENDER_3D_MS, LAZY_RENDER_MAX_MS, LAZY_RENDER_MS
+    from intus.app.views.base import LAZY_RENDER_3D_MAX_MS, LAZY_RENDER_3D_MS, LAZY_RENDER_MAX_MS, LAZY_RENDER_MS
 
     print(f"volume {args.size[2]}x{args.size[1]}x{args.size[0]} int16 + label overlay (opacity 0.5)")
     print(f"  (made in {t_make:.1f} s, shown in {t_open:.2f} s; window {win.width()}x{win.height()}, "
@@ -154,7 +154,7 @@ def main() -> int:
             v.slice_cache.wait()
         return "slice copies" if on else "no slice copies"
 
-    import app.render.slice_cache as sc_mod
+    import intus.app.render.slice_cache as sc_mod
 
     modes = [False, True] if args.compare else [True]
     for _ in range(args.repeat):

@@ -18,7 +18,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 def child(t0: float, path: str | None) -> int:
     sys.path.insert(0, str(ROOT))
-    from app.main import NO_DISPLAY_MESSAGE, create_application, create_main_window, has_display
+    from intus.app.main import NO_DISPLAY_MESSAGE, create_application, create_main_window, has_display
 
     if not has_display():
         sys.stderr.write(NO_DISPLAY_MESSAGE)

@@ -798,7 +798,7 @@ def make_demo_study(folder: str | Path, seed: int = 0,
         dxa=data.dxa,
         files={"mri_nifti": "mri.nii.gz", "mri_dicom": "mri_dicom", "dxa_dicom": "dxa",
                "truth_tissues": "truth/tissues.nii.gz", "truth_dxa_masks": "truth/dxa_masks.nii.gz"},
-        provenance={"generator": "engine.demo.make_demo_study", "seed": subj.seed,
+        provenance={"generator": "intus.engine.demo.make_demo_study", "seed": subj.seed,
                     "subject": subj.to_dict()},
     )
     study.save(root)

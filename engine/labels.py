@@ -10,8 +10,9 @@ from numpy.typing import NDArray
 
 from .errors import InputError
 from .geometry import Geometry
+from .paths import resources_dir
 
-RESOURCES = Path(__file__).resolve().parent.parent / "resources"
+RESOURCES = resources_dir()
 
 
 @dataclass(frozen=True)

@@ -26,3 +26,10 @@ def recovery_dir() -> Path:
     if env:
         return Path(env).expanduser()
     return cache_dir() / "recovery"
+
+
+def resources_dir() -> Path:
+    """The shipped read-only resources (label tables, landmark sets, trained weights):
+    ``resources/`` of a source checkout, ``intus/resources`` inside an installed wheel (the
+    folder beside this package in both layouts)."""
+    return Path(__file__).resolve().parent.parent / "resources"

@@ -7,7 +7,7 @@ if [ -z "${DISPLAY:-}" ] && [ -z "${WAYLAND_DISPLAY:-}" ] && [ "${QT_QPA_PLATFOR
   echo "  On a machine without a screen run it under a virtual X server:  xvfb-run -a make run" >&2
   exit 2
 fi
-demo=$(.venv/bin/python -c "from engine.paths import demo_dir; print(demo_dir())")
+demo=$(.venv/bin/python -c "from intus.engine.paths import demo_dir; print(demo_dir())")
 if [ ! -f "$demo/study.json" ]; then
   echo "make run: writing the demo study to $demo"
   .venv/bin/intus demo --out "$demo"

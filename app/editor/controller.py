@@ -21,8 +21,8 @@ import numpy as np
 from PySide6.QtCore import QEvent, QObject, Qt, QTimer, Signal
 from PySide6.QtGui import QAction, QKeySequence
 
-from engine.errors import InputError
-from engine.labels import Label, LabelMap, LabelTable
+from intus.engine.errors import InputError
+from intus.engine.labels import Label, LabelMap, LabelTable
 
 from ..layers import ImageLayer, LabelLayer, Layer
 from ..render.compose import LabelPlane
@@ -31,7 +31,7 @@ from .brush_cursor import BrushCursor
 from .files import SessionFiles
 
 if TYPE_CHECKING:  # pragma: no cover - engine.editing (scipy) loads with the first session
-    from engine.editing import Autosaver, SegmentEditor
+    from intus.engine.editing import Autosaver, SegmentEditor
 
 log = logging.getLogger(__name__)
 
@@ -178,7 +178,7 @@ class EditorController(SessionFiles, QObject):
 
     def session_for(self, layer: LabelLayer) -> EditSession:
         """The edit session of ``layer`` (created on first use)."""
-        from engine.editing import Autosaver, SegmentEditor
+        from intus.engine.editing import Autosaver, SegmentEditor
 
         s = self.sessions.get(layer.uid)
         if s is not None:

@@ -12,14 +12,14 @@ import logging
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from engine.errors import InputError, IntusError
-from engine.jobs import Job
-from engine.labels import LabelMap
+from intus.engine.errors import InputError, IntusError
+from intus.engine.jobs import Job
+from intus.engine.labels import LabelMap
 
 from ..layers import LabelLayer
 
 if TYPE_CHECKING:  # pragma: no cover
-    from engine.editing import RecoveryInfo
+    from intus.engine.editing import RecoveryInfo
 
     from .controller import EditSession
 
@@ -87,7 +87,7 @@ class SessionFiles:
         """Write the label map to ``path`` (format by name) atomically: at once when
         ``wait`` (returns the path written, or ``None`` after an error), else as a job
         (returns its handle). The map counts as saved as it was when the save started."""
-        from engine.io.labels import write_labels_any
+        from intus.engine.io.labels import write_labels_any
 
         p = Path(path)
         is_seg = p.name.lower().endswith(".dcm")
@@ -115,7 +115,7 @@ class SessionFiles:
                                 f"Cannot save {s.layer.name}")
 
     def _saved(self, s: "EditSession", written: Path, revision: int) -> None:
-        from engine.editing import discard
+        from intus.engine.editing import discard
 
         s.path = written
         s.labelmap.provenance["source"] = str(written)
@@ -133,8 +133,8 @@ class SessionFiles:
     def open_labelmap(self, path: str | Path | None = None, *, wait: bool = False) -> Any:
         """Read a label map into the current study, laid onto the current image's grid
         (exactly when the grids share voxel centres, else resampled to nearest voxels)."""
-        from engine.io.labels import read_labels_any
-        from engine.resample import labelmap_on_grid
+        from intus.engine.io.labels import read_labels_any
+        from intus.engine.resample import labelmap_on_grid
 
         if path is None:
             path = self.win.ask_open_labels_path()
@@ -186,13 +186,13 @@ class SessionFiles:
         d = Path(self.recovery_dir)
         if not d.is_dir() or not any(p.name.endswith(RECOVERY_SUFFIX) for p in d.iterdir()):
             return []
-        from engine.editing import find_recovery
+        from intus.engine.editing import find_recovery
 
         return [r for r in find_recovery(self.recovery_dir) if not r.owner_alive]
 
     def offer_recovery(self) -> list[LabelLayer]:
         """Ask whether to restore the recovery files found; returns the layers restored."""
-        from engine.editing import discard
+        from intus.engine.editing import discard
 
         infos = self.recoverable()
         if not infos:
@@ -215,7 +215,7 @@ class SessionFiles:
     def restore_recovery(self, info: "RecoveryInfo") -> LabelLayer:
         """Bring a recovery file back as a label layer marked unsaved; its autosaves keep
         going to the same file until a save removes it."""
-        from engine.editing import restore
+        from intus.engine.editing import restore
 
         lm = restore(info.path)
         layer = LabelLayer(lm)
@@ -235,7 +235,7 @@ class SessionFiles:
     def resolve_unsaved(self, sessions: list["EditSession"]) -> bool:
         """Ask what to do with unsaved ``sessions`` (Save / Discard / Cancel); ``True``
         when they were saved or discarded, ``False`` to stay."""
-        from engine.editing import discard
+        from intus.engine.editing import discard
 
         if not sessions:
             return True

@@ -8,8 +8,8 @@ import logging
 from pathlib import Path
 from typing import Any
 
-from engine.errors import InputError, IntusError
-from engine.jobs import Job
+from intus.engine.errors import InputError, IntusError
+from intus.engine.jobs import Job
 
 from ..layers import LabelLayer, MeshLayer
 from .files import snapshot
@@ -21,7 +21,7 @@ SURFACE_FORMATS = ("ply", "obj", "stl")
 
 def method_input_error(study, name: str) -> str | None:
     """Why method ``name`` cannot run on ``study`` (``None``: it can)."""
-    from engine.segmentation import resolve_input
+    from intus.engine.segmentation import resolve_input
 
     if study.is_empty:
         return "open a study first"
@@ -34,7 +34,7 @@ def method_input_error(study, name: str) -> str | None:
 
 def fill_segmentation_menu(win) -> None:
     """(Re)build ``win.segmentation_menu``: one entry per method, then the surface commands."""
-    from engine.segmentation import METHODS
+    from intus.engine.segmentation import METHODS
 
     m = win.segmentation_menu
     m.clear()
@@ -64,7 +64,7 @@ def segmentation_actions(win) -> dict[str, Any]:
 def run_segmentation(win, name: str, **params: Any):
     """Run method ``name`` on the open study as a job; returns its handle (``None`` when it
     cannot start). nnU-Net asks for a model folder unless ``model_folder`` is given."""
-    from engine.segmentation import METHODS, segment_job
+    from intus.engine.segmentation import METHODS, segment_job
 
     if name not in METHODS:
         win.report_error("Segmentation", InputError(f"unknown segmentation method {name!r}"))
@@ -123,7 +123,7 @@ def _surface_source(win):
 
 def make_surfaces(win, smoothing: int | None = None, decimate: float | None = None):
     """Meshes of every label of the active label map, as a job; they become mesh layers."""
-    from engine.surface import label_surfaces
+    from intus.engine.surface import label_surfaces
 
     try:
         lm = _surface_source(win)
@@ -156,7 +156,7 @@ def make_surfaces(win, smoothing: int | None = None, decimate: float | None = No
 
 def export_surfaces(win, folder: str | Path | None = None, fmt: str | None = None):
     """Write one mesh file per label (LPS mm) into ``folder`` (asked for when not given)."""
-    from engine.surface import export_surfaces as write_all
+    from intus.engine.surface import export_surfaces as write_all
 
     try:
         lm = _surface_source(win)

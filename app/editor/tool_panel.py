@@ -247,7 +247,7 @@ class SegmentEditorPanel(QDockWidget):
         self.refresh()
 
     def _call(self, fn):
-        from engine.errors import IntusError
+        from intus.engine.errors import IntusError
 
         try:
             return fn()

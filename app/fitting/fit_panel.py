@@ -19,7 +19,7 @@ from PySide6.QtWidgets import (QCheckBox, QComboBox, QDockWidget, QFormLayout, Q
                                QHeaderView, QLabel, QLineEdit, QPushButton, QScrollArea, QTableWidget,
                                QTableWidgetItem, QVBoxLayout, QWidget)
 
-from engine.jobs import Job
+from intus.engine.jobs import Job
 
 from .layers import is_fit_layer
 from .weights import CHOICE_TEXT, WeightSpec, all_weight_specs, changed
@@ -141,8 +141,8 @@ class FitPanel(QDockWidget):
         kind = self.kind_combo.currentData()
         if kind is not None:
             return kind
-        from engine.errors import IntusError
-        from engine.fitting.run import input_kind
+        from intus.engine.errors import IntusError
+        from intus.engine.fitting.run import input_kind
 
         try:
             return input_kind(self.study)
@@ -299,7 +299,7 @@ class FitPanel(QDockWidget):
     # -- running --------------------------------------------------------------------------------------
     def run_fit(self):
         """Run the chosen fit with the form's weights as a job; returns its handle (or None)."""
-        from engine.errors import InputError
+        from intus.engine.errors import InputError
 
         from .jobs import fit_study_job
 

@@ -5,8 +5,8 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
-from engine.jobs import CancelToken, Job, Progress
-from engine.study import Study
+from intus.engine.jobs import CancelToken, Job, Progress
+from intus.engine.study import Study
 
 from .layers import fit_layers
 
@@ -24,15 +24,15 @@ def fit_study_job(study: Study, kind: str | None = None, item: str | None = None
     weights = dict(weights or {})
 
     def run(progress: Progress, cancel: CancelToken) -> tuple[Any, list]:
-        from engine.body import cache
-        from engine.fitting import run as fitting
+        from intus.engine.body import cache
+        from intus.engine.fitting import run as fitting
 
         cache.ensure_cache_job().fn(progress.sub(0.0, 0.1), cancel)
         cancel.raise_if_cancelled()
         result = fitting.fit_input(study, kind=kind, item=item, progress=progress.sub(0.1, 0.9),
                                    cancel=cancel, **weights)
         if weights:
-            from engine.segmentation.provenance import jsonable
+            from intus.engine.segmentation.provenance import jsonable
 
             result.source["weights"] = jsonable(weights)
         cancel.raise_if_cancelled()
@@ -48,7 +48,7 @@ def phantom_job(folder: str | Path, seed: int = 0, sex: str | None = None) -> Jo
     out = Path(folder)
 
     def run(progress: Progress, cancel: CancelToken) -> Any:
-        from engine.phantom import generate
+        from intus.engine.phantom import generate
 
         from ..document import build_document
 

@@ -8,8 +8,8 @@ from __future__ import annotations
 
 from typing import Any
 
-from engine.jobs import CancelToken, Progress, no_progress
-from engine.study import Study
+from intus.engine.jobs import CancelToken, Progress, no_progress
+from intus.engine.study import Study
 
 from ..layers import LabelLayer, Layer, MeshLayer
 
@@ -41,7 +41,7 @@ def fit_layers(result: Any, study: Study | None = None, progress: Progress | Non
     out: list[Layer] = [body]
     dxa = study.dxa if study is not None else None
     if result.kind == "dxa" and dxa is not None:
-        from engine.fitting.agreement import agreement_labelmap
+        from intus.engine.fitting.agreement import agreement_labelmap
 
         progress(0.2, "agreement with the skin mask")
         lab = agreement_labelmap(result, dxa, study=study, progress=progress.sub(0.2, 0.9), cancel=cancel)
@@ -56,7 +56,7 @@ def add_fit_layers(layers: Any, study: Study, progress: Progress | None = None,
                    cancel: CancelToken | None = None) -> list[Layer]:
     """Append :func:`fit_layers` of the study's latest fit to a :class:`LayerList`; a fit
     that cannot be shown becomes a warning of the study instead of an error."""
-    from engine.errors import IntusError, JobCancelled
+    from intus.engine.errors import IntusError, JobCancelled
 
     try:
         new = fit_layers(study.fits[-1], study, progress, cancel)

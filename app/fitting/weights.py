@@ -75,7 +75,7 @@ class WeightSpec:
 
 
 def options_class(kind: str) -> type:
-    from engine.fitting.run import options_class as cls
+    from intus.engine.fitting.run import options_class as cls
 
     return cls(kind)
 
@@ -84,7 +84,7 @@ def weight_specs(kind: str) -> list[WeightSpec]:
     """The editable weights and options of fit ``kind`` (``"dxa"``, ``"mri"``, ``"mesh"``) in
     the order of :func:`engine.fitting.run.known_weights`; names it lists that a form cannot
     edit (e.g. DXA ``landmarks``) are left out."""
-    from engine.fitting.run import known_weights
+    from intus.engine.fitting.run import known_weights
 
     names = known_weights(kind)
     fields = {f.name: f for f in dataclasses.fields(options_class(kind))}

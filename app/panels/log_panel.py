@@ -1,4 +1,4 @@
-"""A dock showing the Python ``logging`` records of the ``engine`` and ``app`` loggers
+"""A dock showing the Python ``logging`` records of the ``intus`` loggers (``intus.engine``, ``intus.app``, ``intus.plugins``)
 (thread-safe: records from worker threads are queued to the GUI thread)."""
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ import logging
 from PySide6.QtCore import QObject, Qt, Signal, Slot
 from PySide6.QtWidgets import QDockWidget, QPlainTextEdit
 
-LOGGERS = ("engine", "app", "plugins")
+LOGGERS = ("intus",)
 _COLORS = {logging.ERROR: "#e04040", logging.WARNING: "#d08000", logging.INFO: "#c8c8c8",
            logging.DEBUG: "#808080"}
 

@@ -9,8 +9,8 @@ from PySide6.QtGui import QKeySequence, QShortcut
 from PySide6.QtWidgets import (QApplication, QDockWidget, QHBoxLayout, QHeaderView, QLabel, QPushButton,
                                QTableWidget, QTableWidgetItem, QVBoxLayout, QWidget)
 
-from engine.jobs import Job
-from engine.stats import LabelStats, label_stats, to_csv
+from intus.engine.jobs import Job
+from intus.engine.stats import LabelStats, label_stats, to_csv
 
 #: refresh this long after the last edit
 DEBOUNCE_MS = 400
@@ -129,7 +129,7 @@ class StatsPanel(QDockWidget):
         if now or lm.array.size <= SYNC_VOXELS:
             self._show(label_stats(lm, image, total=True), layer, img)
             return
-        from engine.labels import LabelMap
+        from intus.engine.labels import LabelMap
 
         snap = LabelMap(lm.array.copy(), lm.geometry, lm.table, name=lm.name)
 

@@ -27,7 +27,7 @@ from vtkmodules.vtkCommonCore import vtkPoints
 from vtkmodules.vtkCommonDataModel import vtkCellArray, vtkPolyData
 from vtkmodules.vtkRenderingCore import vtkActor, vtkPolyDataMapper
 
-from engine.mesh_slicing import MeshSlicer, polylines_to_segments, projected_outline
+from intus.engine.mesh_slicing import MeshSlicer, polylines_to_segments, projected_outline
 
 from ..layers import Layer, LayerList, MeshLayer
 

@@ -9,7 +9,7 @@ from vtkmodules.vtkCommonMath import vtkMatrix4x4
 from vtkmodules.vtkCommonDataModel import vtkCellArray, vtkPolyData
 from vtkmodules.vtkRenderingCore import vtkRenderWindow, vtkWindowToImageFilter
 
-from engine.mesh import Mesh
+from intus.engine.mesh import Mesh
 
 
 def mesh_to_polydata(mesh: Mesh) -> vtkPolyData:

@@ -14,7 +14,7 @@ installed package:
 and the GUI never blocks), with progress parsed from Anny's log messages. Cache files are
 written atomically (temporary file + rename) so a killed build never leaves a corrupt file.
 
-Run as ``python -m engine.body.cache --build`` to build it from a shell.
+Run as ``python -m intus.engine.body.cache --build`` to build it from a shell.
 """
 from __future__ import annotations
 
@@ -169,11 +169,9 @@ def ensure_cache_job(local_changes: str = "none") -> Job[Path]:
         progress(0.0, "building the Anny body model (about a minute, once)")
         env = dict(os.environ)
         env[ENV_VAR] = str(anny_cache_dir())
-        root = str(Path(__file__).resolve().parents[2])
-        env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
         proc = subprocess.Popen(
-            [sys.executable, "-m", "engine.body.cache", "--build", "--local-changes", local_changes],
-            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env, cwd=root)
+            [sys.executable, "-m", "intus.engine.body.cache", "--build", "--local-changes", local_changes],
+            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
         lines: queue.Queue[str] = queue.Queue()
         errors: list[str] = []
 

@@ -345,7 +345,7 @@ def simulate_phantom(seed: int, index: int = 0, sex: str | None = None,
                          provenance={"method": "anatomical phantom ground truth", **facts["phantom"]})
     labels.provenance.update(facts["phantom"])
     mri.metadata.update(facts)
-    provenance = {"generator": "engine.phantom.generate", "seed": int(seed), "index": int(index),
+    provenance = {"generator": "intus.engine.phantom.generate", "seed": int(seed), "index": int(index),
                   "bones": bones_note, "settings": _settings_dict(cfg),
                   **({"bone_length_residuals_mm": skeleton.residuals_mm} if skeleton is not None else {}),
                   "body_model": getattr(model, "name", "body")}

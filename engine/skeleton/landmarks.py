@@ -6,7 +6,7 @@ vertices and follows the body for every shape and pose of the same topology. The
 Anny ship in ``resources/landmarks/anny.json``; they were chosen once, by geometry, on Anny's
 template (default phenotype, zero pose) with :func:`build_anny_landmarks`::
 
-    python -m engine.skeleton.landmarks build [--out resources/landmarks/anny.json] [--png check.png]
+    python -m intus.engine.skeleton.landmarks build [--out resources/landmarks/anny.json] [--png check.png]
 
 Each rule finds a point on the template surface (the extreme of a plane section in a
 direction, the first hit of a ray from inside the body, or the mean of a vertex patch) and
@@ -40,8 +40,9 @@ import numpy as np
 from numpy.typing import NDArray
 
 from ..errors import InputError, ModelError
+from ..paths import resources_dir
 
-RESOURCES = Path(__file__).resolve().parents[2] / "resources" / "landmarks"
+RESOURCES = resources_dir() / "landmarks"
 #: scores (mm) closer than this are ties in the builder's rankings (above float32 rounding
 #: of template coordinates, about 1e-4 mm; far below any anatomical difference)
 TIE_MM = 1e-3

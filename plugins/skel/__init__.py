@@ -3,7 +3,7 @@
 Entry point (``pyproject.toml``)::
 
     [project.entry-points."intus.predictors"]
-    skel = "plugins.skel:SkelPredictor"
+    skel = "intus.plugins.skel:SkelPredictor"
 """
 from .predictor import FittedBody, SkelPredictor, export_result
 

@@ -48,9 +48,9 @@ from typing import Any, Mapping
 import numpy as np
 from numpy.typing import NDArray
 
-from engine.errors import InputError, ModelError
-from engine.jobs import CancelToken, Progress
-from engine.mesh import Mesh
+from intus.engine.errors import InputError, ModelError
+from intus.engine.jobs import CancelToken, Progress
+from intus.engine.mesh import Mesh
 
 
 @dataclass
@@ -70,7 +70,7 @@ class FittedBody:
 
 def _load_fit_folder(folder: Path) -> Any:
     """The body fit (DXA, MRI or mesh) saved in ``folder`` by ``intus fit`` or a study."""
-    from engine.fitting.store import load_fit
+    from intus.engine.fitting.store import load_fit
 
     if not (folder / "fit.json").is_file():
         raise InputError("not a fitted-body folder (no fit.json)", folder)
@@ -79,7 +79,7 @@ def _load_fit_folder(folder: Path) -> Any:
 
 def as_fitted_body(obj: Any) -> FittedBody:
     """Normalise the accepted input forms (see the module docstring)."""
-    from engine.body.model import WorldTransform
+    from intus.engine.body.model import WorldTransform
 
     if isinstance(obj, FittedBody):
         return obj
@@ -114,7 +114,7 @@ def as_fitted_body(obj: Any) -> FittedBody:
 def _body_model(name: str) -> Any:
     if name != "anny":
         raise ModelError(f"the skel predictor rigs the Anny body model, not {name!r}")
-    from engine.body.anny_model import anny_model
+    from intus.engine.body.anny_model import anny_model
     return anny_model()
 
 
@@ -146,7 +146,7 @@ class SkelPredictor:
 
     def rig_for(self, model: Any, shape: Mapping[str, float]) -> Any:
         """The rig of a shape (cached per predictor instance)."""
-        from engine.skeleton.rig import build_rig
+        from intus.engine.skeleton.rig import build_rig
 
         key = (model.name, tuple(sorted((k, round(float(v), 6)) for k, v in shape.items())))
         if key not in self._rigs:
@@ -185,8 +185,8 @@ class SkelPredictor:
         return res
 
     def _predict_intus(self, body: FittedBody, progress: Progress, cancel: CancelToken) -> dict[str, Any]:
-        from engine.body.model import cpu_fit_mode
-        from engine.skeleton.fit import fit_to_mesh
+        from intus.engine.body.model import cpu_fit_mode
+        from intus.engine.skeleton.fit import fit_to_mesh
 
         model = _body_model(body.model)
         progress(0.02, "placing the skeleton in the body")
@@ -244,7 +244,7 @@ def body_surface(body: FittedBody, model: Any = None) -> tuple[NDArray[np.float6
 def bone_joint_targets(result: Mapping[str, Any]) -> dict[str, NDArray[np.float64]]:
     """``{SKEL bone: (3,) mm}`` from an Intus prediction: each BSM bone's joint (the one that
     moves it) is SKEL's joint of the same bone (the patellae have none in SKEL)."""
-    from engine.skeleton.bsm import BSM_BONES
+    from intus.engine.skeleton.bsm import BSM_BONES
 
     tree = result["skeleton"].tree
     joints = result["joint_centres"]
@@ -258,8 +258,8 @@ def export_result(result: Mapping[str, Any], folder: str | Path, formats: Any = 
     (posed bones), ``joints.json`` (mm) and ``metrics.json``; a published-SKEL prediction
     (no OpenSim model) writes ``meshes/``, ``skel_params.json`` (betas, pose in rad, the
     model file) and the two JSON files. Returns the paths."""
-    from engine.atomic import write_text_atomic
-    from engine.skeleton.export import export_skeleton, write_bone_meshes
+    from intus.engine.atomic import write_text_atomic
+    from intus.engine.skeleton.export import export_skeleton, write_bone_meshes
 
     out = Path(folder)
     if "skeleton" in result:

@@ -66,10 +66,10 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 from numpy.typing import NDArray
 
-from engine.errors import InputError, ModelError
-from engine.mesh import Mesh
-from engine.skeleton.bsm import POSE_DOF
-from engine.skeleton.geometry import opensim_to_lps
+from intus.engine.errors import InputError, ModelError
+from intus.engine.mesh import Mesh
+from intus.engine.skeleton.bsm import POSE_DOF
+from intus.engine.skeleton.geometry import opensim_to_lps
 
 #: keys of a SKEL pickle that body-models reads
 REQUIRED_KEYS: tuple[str, ...] = (
@@ -261,7 +261,7 @@ class PublishedSkel:
         self.parents = [-1] + [col[int(p)] for p in kin[0, 1:]]
         self.scaling = BoneScaling(self.bone_names, self.parents, self._j0.double().numpy())
         self.skin_faces = np.asarray(self.model.faces.numpy(), np.int64)
-        from engine.surface import signed_volume
+        from intus.engine.surface import signed_volume
 
         rest = np.asarray(self.model.rest_vertices.numpy(), float)
         flip = signed_volume(rest, self.skin_faces) < 0
@@ -430,7 +430,7 @@ def fit_to_vertices(model: PublishedSkel, vertices_mm: NDArray[np.float64], iter
     """Fit SKEL's shape, pose and global transform to a body surface in SKEL's topology
     (vertex correspondence; world LPS mm, upright, facing anterior) with torch LBFGS.
     Surfaces of other topologies: :func:`fit_to_surface`."""
-    from engine.body.model import cpu_fit_mode
+    from intus.engine.body.model import cpu_fit_mode
 
     with cpu_fit_mode(1):  # small tensors: one thread is faster than two on a shared machine
         return _fit_to_vertices(model, vertices_mm, iters, beta_weight, cancel)
@@ -440,7 +440,7 @@ def _fit_to_vertices(model: PublishedSkel, vertices_mm: NDArray[np.float64], ite
                      cancel: Any) -> PublishedFit:
     import torch
 
-    from engine.skeleton.geometry import lps_to_opensim
+    from intus.engine.skeleton.geometry import lps_to_opensim
 
     t0 = time.monotonic()
     target = lps_to_opensim(np.asarray(vertices_mm, float))
@@ -527,7 +527,7 @@ def fit_to_surface(model: PublishedSkel, vertices_mm: Any, faces: Any = None,
     (N, 3) world LPS mm (patient frame: head to S, face to A), optional triangles ``faces``
     (without them the points are matched point to point), optional ``joints_mm`` =
     ``{SKEL bone: (3,) mm}`` targets for the bones' joints."""
-    from engine.body.model import cpu_fit_mode
+    from intus.engine.body.model import cpu_fit_mode
 
     with cpu_fit_mode(1):  # small tensors: one thread is faster than two on a shared machine
         return _fit_to_surface(model, vertices_mm, faces, joints_mm, options or SurfaceFitOptions(), progress, cancel)
@@ -537,9 +537,9 @@ def _fit_to_surface(model: PublishedSkel, vertices_mm: Any, faces: Any, joints_m
                     opts: SurfaceFitOptions, progress: Any, cancel: Any) -> PublishedFit:
     import torch
 
-    from engine.fitting.points import SurfaceTerms, point_to_surface, surface_samples
-    from engine.skeleton.geometry import OPENSIM_TO_LPS
-    from engine.surface import signed_volume
+    from intus.engine.fitting.points import SurfaceTerms, point_to_surface, surface_samples
+    from intus.engine.skeleton.geometry import OPENSIM_TO_LPS
+    from intus.engine.surface import signed_volume
     from scipy.spatial import cKDTree
 
     t0 = time.monotonic()

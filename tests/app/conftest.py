@@ -9,12 +9,12 @@ os.environ.setdefault("QT_QPA_PLATFORM", "xcb")
 import numpy as np
 import pytest
 
-from engine.dxa import DxaScan, coronal_geometry
-from engine.geometry import Geometry
-from engine.image import Image
-from engine.labels import LabelMap, LabelTable
-from engine.study import Study
-from engine.surface import mask_surface
+from intus.engine.dxa import DxaScan, coronal_geometry
+from intus.engine.geometry import Geometry
+from intus.engine.image import Image
+from intus.engine.labels import LabelMap, LabelTable
+from intus.engine.study import Study
+from intus.engine.surface import mask_surface
 
 #: voxel grid of the synthetic volume: array [k, j, i], stored "RAS-like" (i -> R, j -> A)
 SHAPE = (20, 36, 30)
@@ -104,8 +104,8 @@ def _module_window(qapp, tmp_path_factory):
     from PySide6.QtCore import QSettings
     from PySide6.QtTest import QTest
 
-    from app.main_window import MainWindow
-    from engine.predictors import Registry
+    from intus.app.main_window import MainWindow
+    from intus.engine.predictors import Registry
 
     settings = QSettings(str(tmp_path_factory.mktemp("settings") / "intus.ini"), QSettings.IniFormat)
     win = MainWindow(registry=Registry(), settings=settings)
@@ -122,8 +122,8 @@ def _module_window(qapp, tmp_path_factory):
 def window(_module_window, qtbot):
     """The module's main window, reset: empty document, default layout, private settings,
     an empty predictor registry, no notifications."""
-    from app.document import Document
-    from engine.predictors import Registry
+    from intus.app.document import Document
+    from intus.engine.predictors import Registry
 
     win = _module_window
     win.runner.cancel_all()
@@ -151,7 +151,7 @@ class Ui:
     @staticmethod
     def grab(view) -> np.ndarray:
         """(h, w, 3) uint8 pixels of a VTK view, row 0 at the top."""
-        from app.views.vtk_utils import grab_pixels
+        from intus.app.views.vtk_utils import grab_pixels
 
         view.render_now()
         return grab_pixels(view.GetRenderWindow())

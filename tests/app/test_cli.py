@@ -8,12 +8,12 @@ import nibabel as nib
 import numpy as np
 import pytest
 
-from engine.geometry import Geometry
-from engine.image import Image
+from intus.engine.geometry import Geometry
+from intus.engine.image import Image
 
 
 def intus(*args, cwd=None):
-    return subprocess.run([sys.executable, "-m", "app.cli", *args], capture_output=True, text=True,
+    return subprocess.run([sys.executable, "-m", "intus.app.cli", *args], capture_output=True, text=True,
                           cwd=cwd, timeout=300)
 
 
@@ -61,7 +61,7 @@ def test_usage_error_exits_2():
 
 
 def test_info_on_a_dicom_folder_lists_series_and_picks_one(tmp_path):
-    from engine.io.dicom_write import write_series
+    from intus.engine.io.dicom_write import write_series
 
     g = Geometry(origin=(0, 0, 0), spacing=(1, 1, 2))
     write_series(Image(np.zeros((3, 8, 8), np.int16), g), tmp_path, description="T1 AX", series_number=1)
@@ -77,8 +77,8 @@ def test_info_on_a_dicom_folder_lists_series_and_picks_one(tmp_path):
 
 
 def test_info_on_a_label_map(tmp_path):
-    from engine.io.labels import write_labels_any
-    from engine.labels import LabelMap, LabelTable
+    from intus.engine.io.labels import write_labels_any
+    from intus.engine.labels import LabelMap, LabelTable
 
     lm = LabelMap(np.array([[[0, 1], [3, 3]]], np.uint8), Geometry(spacing=(1, 2, 3)), LabelTable.named("tissues"))
     p = write_labels_any(lm, tmp_path / "t.seg.nrrd")
@@ -109,7 +109,7 @@ def test_segment_writes_labels_and_prints_statistics(tmp_path):
     assert d["method"] == "dxa-osso" and out.exists()
     rows = {row["name"]: row for row in d["labels"]}
     assert rows["Bone"]["area_cm2"] > 0 and rows["Body"]["area_cm2"] > rows["Bone"]["area_cm2"]
-    from engine.io.labels import read_labels_any
+    from intus.engine.io.labels import read_labels_any
 
     back = read_labels_any(out)
     assert int((back.array == 2).sum()) == rows["Bone"]["voxels"]
@@ -145,7 +145,7 @@ def test_fit_on_a_dxa_scan_saves_the_fit_and_prints_metrics(tmp_path):
     assert r.returncode == 0, r.stderr
     d = json.loads(r.stdout)
     assert d["kind"] == "dxa" and 0.85 <= d["iou"] <= 1.0 and d["flagged"] is False
-    from engine.fitting.store import BodyFitResult
+    from intus.engine.fitting.store import BodyFitResult
 
     back = BodyFitResult.load(tmp_path / "fit")
     assert back.metrics["iou"] == pytest.approx(d["iou"])
@@ -156,7 +156,7 @@ def test_fit_on_a_dxa_scan_saves_the_fit_and_prints_metrics(tmp_path):
     p = json.loads(r.stdout)
     assert p["predictor"] == "skel"
     osim = next((tmp_path / "skel").rglob("*.osim"))
-    from engine.skeleton.osim import load_osim
+    from intus.engine.skeleton.osim import load_osim
 
     model = load_osim(osim)
     assert len(model.bodies) >= 20
@@ -184,7 +184,7 @@ def _human_skel_standin(path: Path) -> Path:
     import os
 
     os.environ.setdefault("INTUS_ANNY_CACHE_DIR", str(Path.home() / ".cache" / "intus" / "anny"))
-    from engine.body.anny_model import anny_model
+    from intus.engine.body.anny_model import anny_model
 
     src = Path(__file__).resolve().parents[1] / "plugins" / "skel" / "skel_standin.py"
     spec = importlib.util.spec_from_file_location("intus_test_skel_standin", src)

@@ -1,4 +1,4 @@
-from app.dialogs import SeriesDialog
+from intus.app.dialogs import SeriesDialog
 
 
 def test_series_dialog_lists_series_and_preselects_the_largest(qtbot):

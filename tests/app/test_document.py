@@ -1,10 +1,10 @@
 import numpy as np
 
-from app.document import available_inputs, build_document
-from engine.geometry import Geometry
-from engine.jobs import Progress
-from engine.labels import LabelMap, LabelTable
-from engine.study import Study
+from intus.app.document import available_inputs, build_document
+from intus.engine.geometry import Geometry
+from intus.engine.jobs import Progress
+from intus.engine.labels import LabelMap, LabelTable
+from intus.engine.study import Study
 
 
 def test_build_document_resamples_off_grid_layers_in_advance(volume_study):

@@ -7,9 +7,9 @@ import time
 
 from PySide6.QtCore import QThread, QTimer, Qt
 
-from app.jobs import JobRunner
-from engine.errors import InputError
-from engine.jobs import Job
+from intus.app.jobs import JobRunner
+from intus.engine.errors import InputError
+from intus.engine.jobs import Job
 
 
 def looping_job(steps: int = 10_000, started: threading.Event | None = None):

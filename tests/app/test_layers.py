@@ -1,11 +1,11 @@
 import numpy as np
 
-from app.layers import (ImageLayer, LabelLayer, LayerList, MeshLayer, Signal, layers_from_result,
+from intus.app.layers import (ImageLayer, LabelLayer, LayerList, MeshLayer, Signal, layers_from_result,
                         layers_from_study)
-from engine.geometry import Geometry
-from engine.image import Image
-from engine.labels import Label, LabelMap, LabelTable
-from engine.mesh import Mesh
+from intus.engine.geometry import Geometry
+from intus.engine.image import Image
+from intus.engine.labels import Label, LabelMap, LabelTable
+from intus.engine.mesh import Mesh
 
 
 def test_signal_connect_emit_disconnect():

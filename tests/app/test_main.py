@@ -2,7 +2,7 @@ import subprocess
 import sys
 from pathlib import Path
 
-from app.main import has_display, run_gui
+from intus.app.main import has_display, run_gui
 
 ROOT = Path(__file__).resolve().parents[2]
 

@@ -12,11 +12,11 @@ import pytest
 from PySide6.QtCore import QMimeData, QPoint, QPointF, Qt, QUrl
 from PySide6.QtGui import QDropEvent
 
-from app.main_window import format_lps
-from engine.geometry import Geometry
-from engine.image import Image
-from engine.labels import Label, LabelMap, LabelTable
-from engine.study import Study
+from intus.app.main_window import format_lps
+from intus.engine.geometry import Geometry
+from intus.engine.image import Image
+from intus.engine.labels import Label, LabelMap, LabelTable
+from intus.engine.study import Study
 
 LT_COLOR = LabelTable.named("tissues").by_value(2).color
 
@@ -204,7 +204,7 @@ def test_status_bar_shows_value_and_lps_position_under_the_mouse(window, volume_
 
 
 def test_open_nifti_as_a_job_and_recent_files(window, tmp_path, qtbot, volume_study):
-    from engine.io.nifti import write_image
+    from intus.engine.io.nifti import write_image
 
     path = tmp_path / "scan.nii.gz"
     write_image(volume_study.images[0], path)
@@ -290,7 +290,7 @@ def test_generate_demo_runs_as_a_job_and_opens_the_study(window, tmp_path, qtbot
         volume_study.save(folder)
         return Study.load(folder)
 
-    monkeypatch.setitem(sys.modules, "engine.demo", types.SimpleNamespace(make_demo_study=make_demo_study))
+    monkeypatch.setitem(sys.modules, "intus.engine.demo", types.SimpleNamespace(make_demo_study=make_demo_study))
     h = window.generate_demo(tmp_path / "demo")
     qtbot.waitUntil(lambda: h.done, timeout=10000)
     assert h.state == "finished", h.error

@@ -3,8 +3,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from engine.predictors import Registry
-from engine.surface import mask_surface
+from intus.engine.predictors import Registry
+from intus.engine.surface import mask_surface
 
 
 class OrganSurface:

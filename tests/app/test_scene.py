@@ -1,10 +1,10 @@
 import numpy as np
 
-from app.layers import ImageLayer, LabelLayer, LayerList
-from app.scene import GridScene
-from engine.geometry import Geometry
-from engine.image import Image
-from engine.labels import LabelMap, LabelTable
+from intus.app.layers import ImageLayer, LabelLayer, LayerList
+from intus.app.scene import GridScene
+from intus.engine.geometry import Geometry
+from intus.engine.image import Image
+from intus.engine.labels import LabelMap, LabelTable
 
 
 def _scene(volume_study):

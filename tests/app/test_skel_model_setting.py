@@ -7,9 +7,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from engine.predictors import Registry
-from engine.study import Study
-from plugins.skel import SkelPredictor
+from intus.engine.predictors import Registry
+from intus.engine.study import Study
+from intus.plugins.skel import SkelPredictor
 
 def _standin_module():
     """tests/plugins/skel/skel_standin.py, loaded by path (test folders are separate packages)."""
@@ -176,7 +176,7 @@ def test_a_vanished_file_is_a_clear_error_and_nothing_runs(skel_window, qtbot, d
 
 
 def test_without_body_models_the_app_says_how_to_install_it(skel_window, qtbot, dialog, tmp_path, monkeypatch):
-    import app.skel_model as skel_model
+    import intus.app.skel_model as skel_model
 
     monkeypatch.setattr(skel_model, "body_models_available", lambda: False)
     w = skel_window

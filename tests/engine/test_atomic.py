@@ -1,6 +1,6 @@
 import pytest
 
-from engine.atomic import atomic_path, write_text_atomic
+from intus.engine.atomic import atomic_path, write_text_atomic
 
 
 def test_atomic_write_replaces_and_keeps_old_on_failure(tmp_path):

@@ -2,13 +2,13 @@ import numpy as np
 import pytest
 from scipy import ndimage
 
-from engine.demo import SPACING, demo_subject, make_demo_study, simulate
-from engine.dxa import CORONAL_DIRECTION
-from engine.errors import InputError, JobCancelled
-from engine.io import open_path
-from engine.io.nifti import read_image, read_labels
-from engine.jobs import CancelToken
-from engine.study import Study
+from intus.engine.demo import SPACING, demo_subject, make_demo_study, simulate
+from intus.engine.dxa import CORONAL_DIRECTION
+from intus.engine.errors import InputError, JobCancelled
+from intus.engine.io import open_path
+from intus.engine.io.nifti import read_image, read_labels
+from intus.engine.jobs import CancelToken
+from intus.engine.study import Study
 
 BT, LT, SAT, IMVAT, SKIN = 1, 2, 3, 4, 5
 

@@ -3,8 +3,8 @@ import itertools
 import numpy as np
 import pytest
 
-from engine.errors import InputError
-from engine.geometry import Geometry, canonical_view, orientation_code
+from intus.engine.errors import InputError
+from intus.engine.geometry import Geometry, canonical_view, orientation_code
 
 
 def _rotation(seed: int) -> np.ndarray:

@@ -3,8 +3,8 @@ import threading
 
 import pytest
 
-from engine.errors import JobCancelled
-from engine.jobs import CancelToken, Job, Progress, TextProgressBar
+from intus.engine.errors import JobCancelled
+from intus.engine.jobs import CancelToken, Job, Progress, TextProgressBar
 
 
 def counting_job(n: int):

@@ -1,9 +1,9 @@
 import numpy as np
 import pytest
 
-from engine.errors import InputError
-from engine.geometry import Geometry
-from engine.labels import Label, LabelMap, LabelTable
+from intus.engine.errors import InputError
+from intus.engine.geometry import Geometry
+from intus.engine.labels import Label, LabelMap, LabelTable
 
 
 def test_shipped_tables():

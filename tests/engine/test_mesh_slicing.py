@@ -4,8 +4,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from engine.dxa import coronal_geometry
-from engine.mesh_slicing import (MeshSlicer, mask_contours, plane_segments, polylines_to_segments,
+from intus.engine.dxa import coronal_geometry
+from intus.engine.mesh_slicing import (MeshSlicer, mask_contours, plane_segments, polylines_to_segments,
                                  projected_outline, projected_silhouette)
 
 

@@ -1,8 +1,8 @@
 import numpy as np
 
-from engine.mesh import winding_numbers
-from engine.surface import mask_surface
-from engine.geometry import Geometry
+from intus.engine.mesh import winding_numbers
+from intus.engine.surface import mask_surface
+from intus.engine.geometry import Geometry
 
 
 def test_winding_numbers_tell_inside_from_outside_of_a_closed_surface():

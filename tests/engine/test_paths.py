@@ -3,7 +3,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from engine.paths import cache_dir, recovery_dir
+from intus.engine.paths import cache_dir, recovery_dir
 
 
 def test_recovery_dir_from_its_variable_else_inside_the_cache(monkeypatch, tmp_path):

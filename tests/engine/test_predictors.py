@@ -4,8 +4,8 @@ import textwrap
 
 import pytest
 
-from engine.errors import ModelError
-from engine.predictors import ENTRY_POINT_GROUP, discover
+from intus.engine.errors import ModelError
+from intus.engine.predictors import ENTRY_POINT_GROUP, discover
 
 
 @pytest.fixture

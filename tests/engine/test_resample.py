@@ -4,10 +4,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from engine.errors import InputError
-from engine.geometry import Geometry
-from engine.labels import LabelMap, LabelTable
-from engine.resample import labelmap_on_grid, resample_to_grid
+from intus.engine.errors import InputError
+from intus.engine.geometry import Geometry
+from intus.engine.labels import LabelMap, LabelTable
+from intus.engine.resample import labelmap_on_grid, resample_to_grid
 
 
 def test_same_grid_is_identity_and_integer_shift_moves_voxels():

@@ -7,12 +7,12 @@ import io
 import numpy as np
 import pytest
 
-from engine.dxa import coronal_geometry
-from engine.errors import InputError
-from engine.geometry import Geometry
-from engine.image import Image
-from engine.labels import LabelMap, LabelTable
-from engine.stats import label_stats, to_csv, to_dicts
+from intus.engine.dxa import coronal_geometry
+from intus.engine.errors import InputError
+from intus.engine.geometry import Geometry
+from intus.engine.image import Image
+from intus.engine.labels import LabelMap, LabelTable
+from intus.engine.stats import label_stats, to_csv, to_dicts
 
 
 def _volume():

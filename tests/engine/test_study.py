@@ -3,14 +3,14 @@ import json
 import numpy as np
 import pytest
 
-from engine.dxa import DxaScan, coronal_geometry
-from engine.errors import InputError
-from engine.geometry import Geometry
-from engine.image import Image
-from engine.io import open_path
-from engine.labels import LabelMap, LabelTable
-from engine.mesh import Mesh
-from engine.study import Study, is_study_folder
+from intus.engine.dxa import DxaScan, coronal_geometry
+from intus.engine.errors import InputError
+from intus.engine.geometry import Geometry
+from intus.engine.image import Image
+from intus.engine.io import open_path
+from intus.engine.labels import LabelMap, LabelTable
+from intus.engine.mesh import Mesh
+from intus.engine.study import Study, is_study_folder
 
 
 def _study() -> Study:
@@ -58,7 +58,7 @@ def test_resave_keeps_the_old_study_when_a_write_fails(tmp_path, monkeypatch):
     st = _study()
     st.save(tmp_path / "s")
     before = (tmp_path / "s" / "study.json").read_text()
-    import engine.io.nifti as nifti
+    import intus.engine.io.nifti as nifti
 
     def boom(*a, **k):
         raise OSError("disk full")

@@ -7,25 +7,25 @@ import numpy as np
 import pytest
 import torch
 
-from engine.dxa import coronal_geometry
-from engine.errors import InputError
-from engine.mesh import Mesh
-from engine.study import Study
+from intus.engine.dxa import coronal_geometry
+from intus.engine.errors import InputError
+from intus.engine.mesh import Mesh
+from intus.engine.study import Study
 
 
 @pytest.fixture(scope="module")
 def fits():
     """Three real (short) fits of the shared Anny model to its own renders."""
-    from engine.body.anny_model import anny_model
-    from engine.fitting.dxa import DxaFitOptions, fit_dxa
-    from engine.fitting.mesh import MeshFitOptions, fit_mesh
-    from engine.fitting.points import PointFitOptions, fit_points, surface_samples
-    from engine.fitting.silhouette import silhouette
-    from engine.fitting.store import BodyFitResult
+    from intus.engine.body.anny_model import anny_model
+    from intus.engine.fitting.dxa import DxaFitOptions, fit_dxa
+    from intus.engine.fitting.mesh import MeshFitOptions, fit_mesh
+    from intus.engine.fitting.points import PointFitOptions, fit_points, surface_samples
+    from intus.engine.fitting.silhouette import silhouette
+    from intus.engine.fitting.store import BodyFitResult
 
     anny = anny_model()
     s = anny.shape_from_dict({"weight": 0.7, "height": 0.6})
-    from engine.fitting.common import lying_pose
+    from intus.engine.fitting.common import lying_pose
 
     with torch.no_grad():
         v = anny(s, lying_pose(anny, s)).vertices[0].double().numpy()

@@ -5,11 +5,11 @@ import numpy as np
 import pytest
 import trimesh
 
-from engine.errors import InputError
-from engine.geometry import Geometry
-from engine.io.mesh import read_mesh
-from engine.labels import Label, LabelMap, LabelTable
-from engine.surface import export_surfaces, label_surface, label_surfaces, mask_surface, signed_volume
+from intus.engine.errors import InputError
+from intus.engine.geometry import Geometry
+from intus.engine.io.mesh import read_mesh
+from intus.engine.labels import Label, LabelMap, LabelTable
+from intus.engine.surface import export_surfaces, label_surface, label_surfaces, mask_surface, signed_volume
 
 
 def _oblique() -> Geometry:

@@ -12,11 +12,11 @@ import numpy as np
 import pytest
 from PySide6.QtCore import QPoint, QSettings, Qt
 
-from engine.editing import find_recovery
-from engine.geometry import Geometry
-from engine.image import Image
-from engine.io.labels import read_labels_any, write_labels_any
-from engine.labels import LabelMap, LabelTable
+from intus.engine.editing import find_recovery
+from intus.engine.geometry import Geometry
+from intus.engine.image import Image
+from intus.engine.io.labels import read_labels_any, write_labels_any
+from intus.engine.labels import LabelMap, LabelTable
 
 REPO = Path(__file__).resolve().parents[3]
 
@@ -50,8 +50,8 @@ def ed(window, volume_study_no_mesh):
 
 
 def _own_window(qtbot, tmp_path, **kwargs):
-    from app.main_window import MainWindow
-    from engine.predictors import Registry
+    from intus.app.main_window import MainWindow
+    from intus.engine.predictors import Registry
 
     settings = QSettings(str(tmp_path / "settings.ini"), QSettings.IniFormat)
     kwargs.setdefault("recovery_dir", tmp_path / "recovery")
@@ -134,7 +134,7 @@ def test_open_label_map_is_laid_onto_the_image_grid(ed, qtbot, tmp_path, monkeyp
 
 
 def test_dicom_seg_is_offered_and_written_when_the_image_came_from_dicom(window, qtbot, tmp_path):
-    from engine.io.dicom_write import write_series
+    from intus.engine.io.dicom_write import write_series
 
     g = Geometry(origin=(-20.0, -30.0, 10.0), spacing=(1.2, 1.2, 2.5))
     vol = (np.indices((10, 24, 20)).sum(axis=0) * 10).astype(np.int16)
@@ -209,13 +209,13 @@ CHILD = textwrap.dedent("""
     sys.path.insert(0, sys.argv[1])
     from PySide6.QtCore import QPoint, QSettings, Qt
     from PySide6.QtTest import QTest
-    from app.main import create_application
-    from app.main_window import MainWindow
-    from engine.editing import find_recovery
-    from engine.geometry import Geometry
-    from engine.image import Image
-    from engine.predictors import Registry
-    from engine.study import Study
+    from intus.app.main import create_application
+    from intus.app.main_window import MainWindow
+    from intus.engine.editing import find_recovery
+    from intus.engine.geometry import Geometry
+    from intus.engine.image import Image
+    from intus.engine.predictors import Registry
+    from intus.engine.study import Study
 
     app = create_application()
     rec, out = sys.argv[2], sys.argv[3]
@@ -244,7 +244,7 @@ CHILD = textwrap.dedent("""
 
 
 def test_autosave_then_crash_then_the_next_start_restores_the_edits(qtbot, tmp_path, monkeypatch):
-    from app.main_window import MainWindow
+    from intus.app.main_window import MainWindow
 
     rec = tmp_path / "recovery"
     expected = tmp_path / "expected.npy"
@@ -276,8 +276,8 @@ def test_autosave_then_crash_then_the_next_start_restores_the_edits(qtbot, tmp_p
 
 
 def test_autosave_interval_comes_from_the_settings(qtbot, tmp_path):
-    from app.main_window import MainWindow
-    from engine.predictors import Registry
+    from intus.app.main_window import MainWindow
+    from intus.engine.predictors import Registry
 
     settings = QSettings(str(tmp_path / "s.ini"), QSettings.IniFormat)
     settings.setValue("editor/autosave_s", 2.5)
@@ -292,7 +292,7 @@ def test_autosave_interval_comes_from_the_settings(qtbot, tmp_path):
 
 
 def test_the_start_up_recovery_check_knows_the_engine_suffix():
-    from app.editor.files import RECOVERY_SUFFIX
-    from engine.editing.autosave import SUFFIX
+    from intus.app.editor.files import RECOVERY_SUFFIX
+    from intus.engine.editing.autosave import SUFFIX
 
     assert RECOVERY_SUFFIX == SUFFIX

@@ -5,11 +5,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from app.editor.segment_menu import segmentation_actions
-from engine.geometry import Geometry
-from engine.image import Image
-from engine.segmentation import segment
-from engine.study import Study
+from intus.app.editor.segment_menu import segmentation_actions
+from intus.engine.geometry import Geometry
+from intus.engine.image import Image
+from intus.engine.segmentation import segment
+from intus.engine.study import Study
 
 
 def _tiny_nnunet():

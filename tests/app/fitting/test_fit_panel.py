@@ -12,10 +12,10 @@ import time
 import numpy as np
 import pytest
 
-from app.document import available_inputs, build_document
-from app.fitting.layers import FIT_COLOR, FIT_OPACITY, FLAGGED_COLOR, is_fit_layer
-from engine.jobs import Job
-from engine.mesh import Mesh
+from intus.app.document import available_inputs, build_document
+from intus.app.fitting.layers import FIT_COLOR, FIT_OPACITY, FLAGGED_COLOR, is_fit_layer
+from intus.engine.jobs import Job
+from intus.engine.mesh import Mesh
 
 
 def box(lo, hi):
@@ -33,9 +33,9 @@ SHAPE = {"gender": 0.8, "height": 0.45, "weight": 0.6}
 
 
 def dxa_result(flagged=False, reason=""):
-    from engine.body.model import WorldTransform
-    from engine.fitting.dxa import DxaFit
-    from engine.fitting.store import BodyFitResult
+    from intus.engine.body.model import WorldTransform
+    from intus.engine.fitting.dxa import DxaFit
+    from intus.engine.fitting.store import BodyFitResult
 
     v, f = box(*DXA_BOX)
     fit = DxaFit("anny", dict(SHAPE), np.zeros((1, 3)), np.zeros(3), WorldTransform(), v, np.zeros((1, 3)), f,
@@ -44,9 +44,9 @@ def dxa_result(flagged=False, reason=""):
 
 
 def mri_result():
-    from engine.body.model import WorldTransform
-    from engine.fitting.points import PointFit
-    from engine.fitting.store import BodyFitResult
+    from intus.engine.body.model import WorldTransform
+    from intus.engine.fitting.points import PointFit
+    from intus.engine.fitting.store import BodyFitResult
 
     v, f = box((5.0, 0.0, -10.0), (30.0, 20.0, 15.0))  # inside the conftest volume
     fit = PointFit("anny", dict(SHAPE), np.zeros((1, 3)), np.zeros(3), WorldTransform(), v, v.copy(),
@@ -59,8 +59,8 @@ class FakeFit:
     cancelled, returns the next precomputed result."""
 
     def __init__(self, monkeypatch, results, steps=1):
-        from engine.body import cache
-        from engine.fitting import run
+        from intus.engine.body import cache
+        from intus.engine.fitting import run
 
         self.calls, self.results, self.steps = [], list(results), steps
         monkeypatch.setattr(run, "fit_input", self)
@@ -92,8 +92,8 @@ def colour_at(ui, view, world):
 
 
 def test_the_weights_form_lists_the_fit_options_with_their_defaults(window, panel, dxa_study):
-    from engine.fitting.dxa import DxaFitOptions
-    from engine.fitting.run import known_weights
+    from intus.engine.fitting.dxa import DxaFitOptions
+    from intus.engine.fitting.run import known_weights
 
     window.set_study(dxa_study)
     assert panel.resolved_kind() == "dxa" and panel.item_combo.currentText() == "DXA scan"

@@ -3,11 +3,11 @@ study it opens. The generator (about a minute per subject, tested in tests/engin
 replaced by one writing a small real study."""
 from __future__ import annotations
 
-from engine.study import Study
+from intus.engine.study import Study
 
 
 def test_the_phantom_dialog_returns_folder_seed_and_sex(qtbot, tmp_path):
-    from app.fitting.phantom import PhantomDialog
+    from intus.app.fitting.phantom import PhantomDialog
 
     dlg = PhantomDialog(folder="")
     qtbot.addWidget(dlg)
@@ -20,7 +20,7 @@ def test_the_phantom_dialog_returns_folder_seed_and_sex(qtbot, tmp_path):
 
 
 def test_generate_phantom_runs_as_a_job_and_opens_the_study(window, qtbot, tmp_path, monkeypatch, volume_study):
-    from engine.phantom import generate
+    from intus.engine.phantom import generate
 
     calls, steps = [], []
 

@@ -1,7 +1,7 @@
 from PySide6.QtCore import Qt
 
-from app.layers import ImageLayer, LabelLayer, LayerList, MeshLayer
-from app.panels.layer_panel import LayerPanel
+from intus.app.layers import ImageLayer, LabelLayer, LayerList, MeshLayer
+from intus.app.panels.layer_panel import LayerPanel
 
 
 def test_panel_mirrors_the_model_both_ways(qtbot, volume_study):

@@ -1,15 +1,15 @@
 import logging
 import threading
 
-from app.panels.log_panel import LogPanel
+from intus.app.panels.log_panel import LogPanel
 
 
 def test_log_panel_shows_engine_and_app_records_from_any_thread_errors_in_red(qtbot):
     panel = LogPanel()
     qtbot.addWidget(panel)
     try:
-        logging.getLogger("engine.io").info("read 12 files")
-        t = threading.Thread(target=lambda: logging.getLogger("app.jobs").error("it broke"))
+        logging.getLogger("intus.engine.io").info("read 12 files")
+        t = threading.Thread(target=lambda: logging.getLogger("intus.app.jobs").error("it broke"))
         t.start()
         t.join()
         logging.getLogger("somebody.else").error("not ours")
@@ -21,6 +21,6 @@ def test_log_panel_shows_engine_and_app_records_from_any_thread_errors_in_red(qt
         assert "#e04040" in html  # the error line is red
     finally:
         panel.detach()
-    logging.getLogger("engine").info("after detach")
+    logging.getLogger("intus.engine").info("after detach")
     qtbot.wait(20)
     assert not any("after detach" in t for _, t in panel.lines)

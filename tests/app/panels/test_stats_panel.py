@@ -5,7 +5,7 @@ import numpy as np
 from PySide6.QtCore import Qt
 from PySide6.QtWidgets import QApplication
 
-from engine.stats import label_stats, to_csv
+from intus.engine.stats import label_stats, to_csv
 
 
 def _cell(panel, row, col):

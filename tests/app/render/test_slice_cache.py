@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from app.render.planes import Plane
-from app.render.slice_cache import SliceCache, is_strided, transposed_copy
+from intus.app.render.planes import Plane
+from intus.app.render.slice_cache import SliceCache, is_strided, transposed_copy
 
 
 def _vol(shape=(7, 9, 11), dtype=np.int16):

@@ -4,7 +4,7 @@ from __future__ import annotations
 import numpy as np
 from PySide6.QtCore import QPointF, Qt
 
-from app.main_window import format_lps
+from intus.app.main_window import format_lps
 
 
 def test_dxa_switch_shows_bone_soft_and_both(window, dxa_study, ui):

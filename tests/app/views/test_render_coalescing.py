@@ -7,7 +7,7 @@ import time
 
 import numpy as np
 
-from app.views.base import LAZY_RENDER_MAX_MS
+from intus.app.views.base import LAZY_RENDER_MAX_MS
 
 
 def _recomposes(views):

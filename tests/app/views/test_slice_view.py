@@ -3,9 +3,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from app.layers import ImageLayer, LabelLayer, LayerList
-from app.scene import GridScene
-from app.views.slice_view import SliceView
+from intus.app.layers import ImageLayer, LabelLayer, LayerList
+from intus.app.scene import GridScene
+from intus.app.views.slice_view import SliceView
 
 
 def shown_view(qtbot, study, orientation: str):
@@ -48,7 +48,7 @@ def test_slice_changes_reuse_the_vtk_buffer_and_renders_coalesce(qtbot, volume_s
 
 def _composed_from_volume(view, scene, layers):
     """The RGBA the view should hold, composed from slices of the volumes themselves."""
-    from app.render.compose import ImagePlane, LabelPlane, colormap_lut, compose
+    from intus.app.render.compose import ImagePlane, LabelPlane, colormap_lut, compose
 
     pl = scene.plane(view.orientation)
     img, lab = layers

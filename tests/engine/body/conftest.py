@@ -15,7 +15,7 @@ def anny():
     """The shared Anny body model (builds the cache on the very first run)."""
     import torch
 
-    from engine.body.anny_model import anny_model
+    from intus.engine.body.anny_model import anny_model
 
     torch.set_num_threads(min(2, torch.get_num_threads()))
     return anny_model()

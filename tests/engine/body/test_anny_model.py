@@ -6,9 +6,9 @@ import pytest
 import torch
 from scipy.spatial.transform import Rotation
 
-from engine.body import BODY_PARTS, LANDMARK_NAMES, WorldTransform
-from engine.body.anny_model import anny_age_from_years, years_from_anny_age
-from engine.errors import ModelError
+from intus.engine.body import BODY_PARTS, LANDMARK_NAMES, WorldTransform
+from intus.engine.body.anny_model import anny_age_from_years, years_from_anny_age
+from intus.engine.errors import ModelError
 
 
 def test_native_frame_is_lps(anny):

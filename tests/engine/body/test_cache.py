@@ -6,8 +6,8 @@ from pathlib import Path
 
 import pytest
 
-from engine.body import cache
-from engine.errors import JobCancelled
+from intus.engine.body import cache
+from intus.engine.errors import JobCancelled
 
 
 def test_cache_folder_follows_the_environment(monkeypatch, tmp_path):

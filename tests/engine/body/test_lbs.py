@@ -5,7 +5,7 @@ import numpy as np
 import torch
 from scipy.spatial.transform import Rotation
 
-from engine.body.lbs import kinematic_levels, quaternion_features, rigid_transforms, rodrigues, rotmat_to_rotvec, skin
+from intus.engine.body.lbs import kinematic_levels, quaternion_features, rigid_transforms, rodrigues, rotmat_to_rotvec, skin
 
 
 def test_rodrigues_matches_scipy_and_is_smooth_at_zero():

@@ -6,7 +6,7 @@ import pytest
 import torch
 import trimesh
 
-from engine.body.measure import (BODY_DENSITY_KG_M3, circumference, measure_model, section_loops,
+from intus.engine.body.measure import (BODY_DENSITY_KG_M3, circumference, measure_model, section_loops,
                                  stature_mm, volume_mm3)
 
 
@@ -94,7 +94,7 @@ def test_measurements_agree_with_anny_anthropometry(anny, phenotype):
 
 
 def test_natural_waist_scan_is_close_to_annys_ring(anny):
-    from engine.body.measure import measure_body
+    from intus.engine.body.measure import measure_body
 
     shape = anny.shape_from_dict(PHENOTYPES[0])
     with torch.no_grad():

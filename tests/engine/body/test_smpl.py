@@ -8,8 +8,8 @@ import pytest
 import torch
 from scipy.spatial.transform import Rotation
 
-from engine.body.smpl import SMPL_TO_LPS, SmplModel, load_smpl_file
-from engine.errors import InputError, ModelError, UnsupportedFormatError
+from intus.engine.body.smpl import SMPL_TO_LPS, SmplModel, load_smpl_file
+from intus.engine.errors import InputError, ModelError, UnsupportedFormatError
 
 from .smpl_standin import SMPL_PARENTS, standin_arrays, write_npz, write_pkl
 
@@ -126,7 +126,7 @@ def test_smpl_frame_parts_and_gradients(tmp_path):
     assert head[2] > pelvis[2] + 500 and lw[0] > 500 > -500 > rw[0]  # +z superior, +x left (LPS, mm)
     labels = model.part_labels
     assert set(labels[model.skinning_weights[:, model.joint_index("left_elbow")].numpy() == 1]) == {"forearm.L"}
-    assert set(labels) <= set(__import__("engine.body", fromlist=["BODY_PARTS"]).BODY_PARTS)
+    assert set(labels) <= set(__import__("intus.engine.body", fromlist=["BODY_PARTS"]).BODY_PARTS)
     betas = torch.zeros(1, 10, requires_grad=True)
     pose = torch.zeros(1, 24, 3, requires_grad=True)
     model(betas, pose).vertices.square().sum().backward()

@@ -11,10 +11,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from engine.editing import Autosaver, SegmentEditor, discard, find_recovery, restore
-from engine.errors import InputError
-from engine.geometry import Geometry
-from engine.labels import LabelMap, LabelTable
+from intus.engine.editing import Autosaver, SegmentEditor, discard, find_recovery, restore
+from intus.engine.errors import InputError
+from intus.engine.geometry import Geometry
+from intus.engine.labels import LabelMap, LabelTable
 
 REPO = Path(__file__).resolve().parents[3]
 
@@ -71,9 +71,9 @@ def test_recovery_after_a_killed_process(tmp_path):
         import os, signal, sys
         import numpy as np
         sys.path.insert(0, {str(REPO)!r})
-        from engine.editing import Autosaver, SegmentEditor
-        from engine.geometry import Geometry
-        from engine.labels import LabelMap, LabelTable
+        from intus.engine.editing import Autosaver, SegmentEditor
+        from intus.engine.geometry import Geometry
+        from intus.engine.labels import LabelMap, LabelTable
         a = np.zeros((12, 50, 50), np.uint8)
         lm = LabelMap(a, Geometry(origin=(1, 2, 3), spacing=(0.9, 0.9, 3.0)), LabelTable.named("dxa"),
                       name="edited")

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from scipy import ndimage
 
-from engine.editing import (
+from intus.engine.editing import (
     erase,
     fill_between_slices,
     flood_fill,
@@ -18,7 +18,7 @@ from engine.editing import (
     replace,
     smooth_label,
 )
-from engine.errors import InputError
+from intus.engine.errors import InputError
 
 SPACING = (0.7, 0.9, 2.0)  # mm along i, j, k
 

@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from engine.editing import Autosaver, SegmentEditor
-from engine.geometry import Geometry
-from engine.labels import LabelMap, LabelTable
+from intus.engine.editing import Autosaver, SegmentEditor
+from intus.engine.geometry import Geometry
+from intus.engine.labels import LabelMap, LabelTable
 
 
 def _editor(tmp_path):

@@ -3,9 +3,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from engine.editing import Delta, SegmentEditor, UndoStack, UndoStep, merge, paint_sphere
-from engine.geometry import Geometry
-from engine.labels import LabelMap, LabelTable
+from intus.engine.editing import Delta, SegmentEditor, UndoStack, UndoStep, merge, paint_sphere
+from intus.engine.geometry import Geometry
+from intus.engine.labels import LabelMap, LabelTable
 
 
 def _labelmap(shape=(20, 64, 64), seed=0):

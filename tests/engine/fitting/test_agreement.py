@@ -3,11 +3,11 @@ from __future__ import annotations
 
 import numpy as np
 
-from engine.dxa import DxaScan, coronal_geometry
-from engine.fitting.agreement import BOTH, MASK_ONLY, MODEL_ONLY, agreement_labelmap, dxa_skin_mask
-from engine.image import Image
-from engine.labels import LabelMap, LabelTable
-from engine.study import Study
+from intus.engine.dxa import DxaScan, coronal_geometry
+from intus.engine.fitting.agreement import BOTH, MASK_ONLY, MODEL_ONLY, agreement_labelmap, dxa_skin_mask
+from intus.engine.image import Image
+from intus.engine.labels import LabelMap, LabelTable
+from intus.engine.study import Study
 
 
 def box_mesh(lo, hi):
@@ -20,9 +20,9 @@ def box_mesh(lo, hi):
 
 def box_dxa_fit(v, f):
     """A real DxaFit object holding a box as the fitted surface (no optimisation run)."""
-    from engine.body.model import WorldTransform
-    from engine.fitting.dxa import DxaFit
-    from engine.fitting.store import BodyFitResult
+    from intus.engine.body.model import WorldTransform
+    from intus.engine.fitting.dxa import DxaFit
+    from intus.engine.fitting.store import BodyFitResult
 
     fit = DxaFit("anny", {"height": 0.5}, np.zeros((1, 3)), np.zeros(3), WorldTransform(), v,
                  np.zeros((1, 3)), f, 0.0, False, "", {"boundary_mm": 0.0})

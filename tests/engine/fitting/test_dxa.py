@@ -5,10 +5,10 @@ import numpy as np
 import pytest
 import torch
 
-from engine.dxa import coronal_geometry
-from engine.errors import InputError, JobCancelled
-from engine.fitting.dxa import DxaFit, DxaFitOptions, fit_dxa, fit_dxa_job, lying_pose, threshold_skin_mask
-from engine.fitting.silhouette import silhouette
+from intus.engine.dxa import coronal_geometry
+from intus.engine.errors import InputError, JobCancelled
+from intus.engine.fitting.dxa import DxaFit, DxaFitOptions, fit_dxa, fit_dxa_job, lying_pose, threshold_skin_mask
+from intus.engine.fitting.silhouette import silhouette
 
 GEOM = coronal_geometry((1.5, 1.5), origin=(-450.0, 0.0, 0.0))  # rows/columns 1.5 mm
 SHAPE = (1450, 600)
@@ -58,7 +58,7 @@ def test_recovers_a_synthetic_male_silhouette(anny, male_fit):
 def test_landmarks_and_height_tighten_a_female_fit(anny):
     truth = dict(gender=0.9, age=0.79, muscle=0.4, weight=0.3, height=0.6, proportions=0.6)
     verts, joints, mask = _subject(anny, truth, arm=(12.0, 18.0), tweak=-0.04, shift=(-8.0, -1030.0))
-    from engine.fitting.silhouette import project_np
+    from intus.engine.fitting.silhouette import project_np
 
     names = ("shoulder.L", "shoulder.R", "elbow.L", "elbow.R", "hip.L", "hip.R", "knee.L", "knee.R")
     px = project_np(joints[[anny.landmarks[k] for k in names]], GEOM)
@@ -82,7 +82,7 @@ def test_fit_saves_and_reloads_identically(male_fit, tmp_path):
     assert back.shape == fit.shape and back.iou == fit.iou and back.flagged == fit.flagged
     assert np.array_equal(back.vertices, fit.vertices) and np.array_equal(back.pose, fit.pose)
     assert np.array_equal(back.translation_mm, fit.translation_mm) and back.metrics == fit.metrics
-    from engine.io.mesh import read_mesh
+    from intus.engine.io.mesh import read_mesh
 
     ply = read_mesh(tmp_path / "fit" / "body.ply")
     assert np.allclose(ply.vertices, fit.vertices, atol=1e-3) and np.array_equal(ply.faces, fit.faces)
@@ -143,7 +143,7 @@ def test_threshold_skin_mask_fills_and_keeps_the_body():
 
 def test_any_body_model_can_be_fitted(tmp_path):
     """The fit only uses the BodyModel interface: an SMPL-format stand-in works too."""
-    from engine.body.smpl import SmplModel
+    from intus.engine.body.smpl import SmplModel
 
     standin = _load_standin()
     standin_arrays, write_npz = standin.standin_arrays, standin.write_npz

@@ -6,13 +6,13 @@ import pytest
 import torch
 import trimesh
 
-from engine.errors import InputError, JobCancelled
-from engine.fitting.common import lying_pose
-from engine.fitting.mesh import (Y_UP_TO_LPS, MeshFit, MeshFitOptions, fit_mesh, fit_mesh_job, input_transform,
+from intus.engine.errors import InputError, JobCancelled
+from intus.engine.fitting.common import lying_pose
+from intus.engine.fitting.mesh import (Y_UP_TO_LPS, MeshFit, MeshFitOptions, fit_mesh, fit_mesh_job, input_transform,
                                  is_closed, surface_distances)
-from engine.geometry import Geometry
-from engine.mesh import Mesh
-from engine.surface import mask_surface
+from intus.engine.geometry import Geometry
+from intus.engine.mesh import Mesh
+from intus.engine.surface import mask_surface
 
 STANDING = dict(gender=0.2, age=0.8, muscle=0.6, weight=0.65, height=0.6, proportions=0.45)
 LYING = dict(gender=0.85, age=0.78, muscle=0.35, weight=0.8, height=0.4, proportions=0.6)

@@ -6,12 +6,12 @@ import pytest
 import torch
 import trimesh
 
-from engine.body.measure import volume_mm3
-from engine.errors import InputError, JobCancelled
-from engine.fitting.common import lying_pose, vertex_normals
-from engine.fitting.points import (PointFit, closest_on_triangles, fit_points, fit_points_job, point_to_surface,
+from intus.engine.body.measure import volume_mm3
+from intus.engine.errors import InputError, JobCancelled
+from intus.engine.fitting.common import lying_pose, vertex_normals
+from intus.engine.fitting.points import (PointFit, closest_on_triangles, fit_points, fit_points_job, point_to_surface,
                                    skin_points, surface_samples)
-from engine.geometry import Geometry
+from intus.engine.geometry import Geometry
 
 TRUTH = dict(gender=1.0, age=0.8, muscle=0.4, weight=0.75, height=0.55, proportions=0.5)
 

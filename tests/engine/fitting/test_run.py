@@ -6,23 +6,23 @@ import json
 import numpy as np
 import pytest
 
-from engine.dxa import DxaScan
-from engine.errors import InputError, JobCancelled
-from engine.fitting.points import point_to_surface
-from engine.fitting.run import body_mask, fill_body, fit_input, fit_job, input_kind, known_weights
-from engine.fitting.silhouette import iou, silhouette
-from engine.fitting.store import BodyFitResult, load_fit
-from engine.image import Image
-from engine.io.mesh import read_mesh
-from engine.mesh import Mesh
-from engine.segmentation import dxa_masks
-from engine.study import Study
-from engine.surface import mask_surface
+from intus.engine.dxa import DxaScan
+from intus.engine.errors import InputError, JobCancelled
+from intus.engine.fitting.points import point_to_surface
+from intus.engine.fitting.run import body_mask, fill_body, fit_input, fit_job, input_kind, known_weights
+from intus.engine.fitting.silhouette import iou, silhouette
+from intus.engine.fitting.store import BodyFitResult, load_fit
+from intus.engine.image import Image
+from intus.engine.io.mesh import read_mesh
+from intus.engine.mesh import Mesh
+from intus.engine.segmentation import dxa_masks
+from intus.engine.study import Study
+from intus.engine.surface import mask_surface
 
 
 @pytest.fixture(scope="module")
 def demo():
-    from engine.demo import simulate
+    from intus.engine.demo import simulate
 
     return simulate(0)
 
@@ -123,7 +123,7 @@ def test_paths_and_studies_are_dispatched(demo, anny, tmp_path):
     assert res.source["input"] == str(tmp_path / "case")
     res = fit_input(study, model=anny, use_study_masks=False, sex="M", **quick)
     assert res.source["mask"] == "dxa-osso (computed)" and res.source["sex"] == "M"
-    from engine.io.mesh import write_mesh
+    from intus.engine.io.mesh import write_mesh
 
     write_mesh(demo.meshes[0], tmp_path / "skin.ply")  # the phantom's skin surface, any topology
     res = fit_input(tmp_path / "skin.ply", model=anny, samples=1000, placement_iterations=2, pose_iterations=3,

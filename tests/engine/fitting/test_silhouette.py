@@ -7,8 +7,8 @@ import torch
 from scipy import ndimage
 from skimage.draw import polygon
 
-from engine.dxa import coronal_geometry
-from engine.fitting.silhouette import (agreement_map, boundary_pixels, iou, outside_distance, project,
+from intus.engine.dxa import coronal_geometry
+from intus.engine.fitting.silhouette import (agreement_map, boundary_pixels, iou, outside_distance, project,
                                        project_np, rasterize, sample_map)
 
 

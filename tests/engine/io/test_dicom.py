@@ -17,13 +17,13 @@ from pydicom.uid import (
     generate_uid,
 )
 
-from engine.dxa import DxaScan, coronal_geometry
-from engine.errors import InputError, JobCancelled, UnsupportedFormatError
-from engine.geometry import Geometry
-from engine.image import Image
-from engine.io import dicom
-from engine.io.dicom_write import encode_values, write_dxa, write_multiframe, write_series
-from engine.jobs import CancelToken, Progress
+from intus.engine.dxa import DxaScan, coronal_geometry
+from intus.engine.errors import InputError, JobCancelled, UnsupportedFormatError
+from intus.engine.geometry import Geometry
+from intus.engine.image import Image
+from intus.engine.io import dicom
+from intus.engine.io.dicom_write import encode_values, write_dxa, write_multiframe, write_series
+from intus.engine.jobs import CancelToken, Progress
 
 
 def _rotation(ax: float, ay: float, az: float) -> np.ndarray:
@@ -175,7 +175,7 @@ def test_multi_series_folder_listed_and_each_chosen_by_uid(tmp_path):
 
 
 def test_open_path_and_info_list_series(tmp_path):
-    from engine.io import info, open_path
+    from intus.engine.io import info, open_path
 
     write_series(Image(_ramp((4, 8, 8))), tmp_path, description="only one", series_number=7)
     st = open_path(tmp_path)

@@ -11,9 +11,9 @@ import pydicom
 import pytest
 from pydicom.pixels import apply_modality_lut
 
-from engine.errors import IntusError
-from engine.image import Image
-from engine.io import dicom
+from intus.engine.errors import IntusError
+from intus.engine.image import Image
+from intus.engine.io import dicom
 
 
 def _corpus() -> list[Path]:

@@ -9,11 +9,11 @@ import numpy as np
 import pydicom
 import pytest
 
-from engine.dxa import DxaScan, coronal_geometry
-from engine.errors import InputError, UnsupportedFormatError
-from engine.geometry import Geometry
-from engine.image import Image
-from engine.io.labels import (
+from intus.engine.dxa import DxaScan, coronal_geometry
+from intus.engine.errors import InputError, UnsupportedFormatError
+from intus.engine.geometry import Geometry
+from intus.engine.image import Image
+from intus.engine.io.labels import (
     SEG_SOP_CLASS,
     paste_on_grid,
     read_dicom_seg,
@@ -24,7 +24,7 @@ from engine.io.labels import (
     write_labels_any,
     write_nrrd,
 )
-from engine.labels import Label, LabelMap, LabelTable
+from intus.engine.labels import Label, LabelMap, LabelTable
 
 
 def _oblique_geometry() -> Geometry:
@@ -294,7 +294,7 @@ def test_bad_nrrd_files(tmp_path):
 # -- DICOM-SEG -----------------------------------------------------------------------------------
 @pytest.fixture()
 def mr_series(tmp_path):
-    from engine.io.dicom_write import write_series
+    from intus.engine.io.dicom_write import write_series
 
     g = _oblique_geometry()
     img = Image(np.random.default_rng(0).integers(0, 1000, (12, 20, 24)).astype(np.int16), g,
@@ -400,7 +400,7 @@ def test_dicom_seg_of_a_flipped_label_grid_and_errors(tmp_path, mr_series):
 
 
 def test_dicom_seg_of_dxa_masks(tmp_path):
-    from engine.io.dicom_write import write_dxa
+    from intus.engine.io.dicom_write import write_dxa
 
     g = coronal_geometry((1.2, 0.9), origin=(-200.0, 0.0, 900.0))
     rng = np.random.default_rng(3)

@@ -5,9 +5,9 @@ import numpy as np
 import pytest
 import trimesh
 
-from engine.errors import InputError, UnsupportedFormatError
-from engine.io.mesh import read_mesh, write_mesh
-from engine.mesh import Mesh
+from intus.engine.errors import InputError, UnsupportedFormatError
+from intus.engine.io.mesh import read_mesh, write_mesh
+from intus.engine.mesh import Mesh
 
 
 def _box_mesh() -> Mesh:

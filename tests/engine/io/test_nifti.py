@@ -6,12 +6,12 @@ import pytest
 import SimpleITK as sitk
 from scipy.spatial.transform import Rotation
 
-from engine.errors import InputError, UnsupportedFormatError
-from engine.geometry import Geometry
-from engine.image import Image
-from engine.io import open_path
-from engine.io.nifti import read_image, read_labels, write_image, write_labels
-from engine.labels import Label, LabelMap, LabelTable
+from intus.engine.errors import InputError, UnsupportedFormatError
+from intus.engine.geometry import Geometry
+from intus.engine.image import Image
+from intus.engine.io import open_path
+from intus.engine.io.nifti import read_image, read_labels, write_image, write_labels
+from intus.engine.labels import Label, LabelMap, LabelTable
 
 FLIP = np.diag([-1.0, -1.0, 1.0, 1.0])
 

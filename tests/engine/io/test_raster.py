@@ -3,11 +3,11 @@ import pytest
 import tifffile
 from PIL import Image as PILImage
 
-from engine.dxa import CORONAL_DIRECTION, DxaScan, coronal_geometry
-from engine.errors import InputError
-from engine.image import Image
-from engine.io import open_path
-from engine.io.raster import read_dxa_images, read_raster, write_png
+from intus.engine.dxa import CORONAL_DIRECTION, DxaScan, coronal_geometry
+from intus.engine.errors import InputError
+from intus.engine.image import Image
+from intus.engine.io import open_path
+from intus.engine.io.raster import read_dxa_images, read_raster, write_png
 
 
 def _gradient(dtype, shape=(30, 20), scale=1) -> np.ndarray:

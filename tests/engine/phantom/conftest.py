@@ -13,7 +13,7 @@ os.environ.setdefault("INTUS_ANNY_CACHE_DIR", str(Path.home() / ".cache" / "intu
 @pytest.fixture(scope="session")
 def anny():
     """The shared Anny body model (builds the cache on the very first run)."""
-    from engine.body.anny_model import anny_model
+    from intus.engine.body.anny_model import anny_model
 
     return anny_model()
 
@@ -21,9 +21,9 @@ def anny():
 @pytest.fixture(scope="session")
 def small_settings():
     """Coarse phantom settings that keep a whole phantom to a few seconds."""
-    from engine.phantom.generate import PhantomSettings
-    from engine.phantom.table import TableSettings
-    from engine.phantom.tissues import TissueModel
+    from intus.engine.phantom.generate import PhantomSettings
+    from intus.engine.phantom.table import TableSettings
+    from intus.engine.phantom.tissues import TissueModel
 
     return PhantomSettings(mri_spacing=(6.0, 6.0, 20.0), mri_supersample=(1, 2), dxa_pixel_mm=4.0,
                            tissue=TissueModel(coarse_mm=6.0),

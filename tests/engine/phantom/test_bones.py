@@ -1,15 +1,15 @@
 import numpy as np
 import pytest
 
-from engine.body.measure import volume_mm3
-from engine.mesh import Mesh
-from engine.phantom.bones import (RESIDUAL_QUANTITIES, ROUGH_PLACEMENT, _ansur_bony, apply_bone_residuals,
+from intus.engine.body.measure import volume_mm3
+from intus.engine.mesh import Mesh
+from intus.engine.phantom.bones import (RESIDUAL_QUANTITIES, ROUGH_PLACEMENT, _ansur_bony, apply_bone_residuals,
                                   bone_regression, draw_bone_residuals, merge_meshes, orient_outward,
                                   rajagopal_rest_bones, rough_bones_in_body)
-from engine.phantom.generate import _bone_union
-from engine.phantom.subjects import fit_phenotype, sample_subject
-from engine.phantom.tissues import TissueModel, attach_bones, build_tissues
-from engine.phantom.voxelize import fractions, grid_for_bounds, intervals, sub_rays
+from intus.engine.phantom.generate import _bone_union
+from intus.engine.phantom.subjects import fit_phenotype, sample_subject
+from intus.engine.phantom.tissues import TissueModel, attach_bones, build_tissues
+from intus.engine.phantom.voxelize import fractions, grid_for_bounds, intervals, sub_rays
 
 
 @pytest.fixture(scope="module")
@@ -110,7 +110,7 @@ def test_bone_residuals_follow_the_ansur_spread(sex):
 
 
 def test_residuals_scale_the_segments_and_keep_feet_and_trunk(placed, anny):
-    from engine.skeleton.rig import build_rig
+    from intus.engine.skeleton.rig import build_rig
 
     s, t, _ = placed
     rig = build_rig(anny, fit_phenotype(s, anny).phenotype)

@@ -3,18 +3,18 @@ import json
 import numpy as np
 import pytest
 
-from engine.body.measure import volume_mm3
-from engine.errors import InputError, JobCancelled
-from engine.io import open_path
-from engine.io.mesh import read_mesh
-from engine.io.nifti import read_image, read_labels
-from engine.io.raster import read_raster
-from engine.jobs import CancelToken
-from engine.phantom.generate import deurenberg, generate, simulate_phantom
-from engine.phantom.subjects import sample_subject
-from engine.phantom.voxelize import voxel_fractions, y_extent
-from engine.study import Study
-from engine.mesh import winding_numbers
+from intus.engine.body.measure import volume_mm3
+from intus.engine.errors import InputError, JobCancelled
+from intus.engine.io import open_path
+from intus.engine.io.mesh import read_mesh
+from intus.engine.io.nifti import read_image, read_labels
+from intus.engine.io.raster import read_raster
+from intus.engine.jobs import CancelToken
+from intus.engine.phantom.generate import deurenberg, generate, simulate_phantom
+from intus.engine.phantom.subjects import sample_subject
+from intus.engine.phantom.voxelize import voxel_fractions, y_extent
+from intus.engine.study import Study
+from intus.engine.mesh import winding_numbers
 
 SEED = 4
 BT, LT, SAT, IMVAT = 1, 2, 3, 4
@@ -195,10 +195,10 @@ def test_cancel_and_bad_arguments(tmp_path, small_settings):
 
 
 def test_true_skeleton_is_saved_and_inside_the_body(phantom):
-    from engine.phantom.bones import RESIDUAL_QUANTITIES
-    from engine.phantom.generate import _bone_union
-    from engine.phantom.voxelize import fractions, grid_for_bounds, intervals, sub_rays
-    from engine.skeleton.fit import COORDS
+    from intus.engine.phantom.bones import RESIDUAL_QUANTITIES
+    from intus.engine.phantom.generate import _bone_union
+    from intus.engine.phantom.voxelize import fractions, grid_for_bounds, intervals, sub_rays
+    from intus.engine.skeleton.fit import COORDS
 
     folder, study, _ = phantom
     truth = json.loads((folder / "truth" / "phantom.json").read_text())

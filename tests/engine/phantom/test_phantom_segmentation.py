@@ -7,8 +7,8 @@ shows up.
 import numpy as np
 import pytest
 
-from engine.phantom.generate import simulate_phantom
-from engine.segmentation import dxa_masks, segment_mri
+from intus.engine.phantom.generate import simulate_phantom
+from intus.engine.segmentation import dxa_masks, segment_mri
 
 BT, LT, SAT, IMVAT = 1, 2, 3, 4
 

@@ -1,6 +1,6 @@
 import numpy as np
 
-from engine.phantom.render_dxa import DXA_PHOTONS, dual_energy
+from intus.engine.phantom.render_dxa import DXA_PHOTONS, dual_energy
 
 
 def test_decomposition_recovers_the_areal_densities():

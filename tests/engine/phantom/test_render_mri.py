@@ -1,6 +1,6 @@
 import numpy as np
 
-from engine.phantom.render_mri import NOISE_SIGMA, T1, bias_field, rician, t1_signal, to_int16
+from intus.engine.phantom.render_mri import NOISE_SIGMA, T1, bias_field, rician, t1_signal, to_int16
 
 
 def test_signal_is_the_fraction_weighted_sum():

@@ -1,9 +1,9 @@
 import numpy as np
 import pytest
 
-from engine.body.measure import mass_kg, stature_mm, volume_mm3
-from engine.errors import InputError
-from engine.phantom.subjects import (Subject, ansur_table, fit_phenotype, normalise_sex, sample_subject,
+from intus.engine.body.measure import mass_kg, stature_mm, volume_mm3
+from intus.engine.errors import InputError
+from intus.engine.phantom.subjects import (Subject, ansur_table, fit_phenotype, normalise_sex, sample_subject,
                                      sample_subjects)
 
 

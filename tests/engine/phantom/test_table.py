@@ -2,11 +2,11 @@ import numpy as np
 import pytest
 import trimesh
 
-from engine.body.measure import volume_mm3
-from engine.errors import InputError, JobCancelled
-from engine.jobs import CancelToken, Progress
-from engine.phantom.table import TableSettings, press_on_table
-from engine.phantom.voxelize import y_extent
+from intus.engine.body.measure import volume_mm3
+from intus.engine.errors import InputError, JobCancelled
+from intus.engine.jobs import CancelToken, Progress
+from intus.engine.phantom.table import TableSettings, press_on_table
+from intus.engine.phantom.voxelize import y_extent
 
 FAST = TableSettings(grid_mm=6.0, gap_mm=6.0, outer=8)
 

@@ -1,12 +1,12 @@
 import numpy as np
 import pytest
 
-from engine.body.measure import volume_mm3
-from engine.phantom.bones import rough_bones_in_body
-from engine.phantom.generate import deurenberg, mri_fractions
-from engine.phantom.subjects import fit_phenotype, sample_subject
-from engine.phantom.tissues import TissueModel, attach_bones, build_tissues, vertex_normals
-from engine.phantom.voxelize import grid_for_bounds, voxel_fractions
+from intus.engine.body.measure import volume_mm3
+from intus.engine.phantom.bones import rough_bones_in_body
+from intus.engine.phantom.generate import deurenberg, mri_fractions
+from intus.engine.phantom.subjects import fit_phenotype, sample_subject
+from intus.engine.phantom.tissues import TissueModel, attach_bones, build_tissues, vertex_normals
+from intus.engine.phantom.voxelize import grid_for_bounds, voxel_fractions
 
 TM = TissueModel(coarse_mm=6.0)
 

@@ -2,9 +2,9 @@ import numpy as np
 import pytest
 import trimesh
 
-from engine.errors import InputError
-from engine.geometry import Geometry
-from engine.phantom.voxelize import (fractions, grid_for_bounds, intervals, lengths, path_lengths,
+from intus.engine.errors import InputError
+from intus.engine.geometry import Geometry
+from intus.engine.phantom.voxelize import (fractions, grid_for_bounds, intervals, lengths, path_lengths,
                                      sub_rays, union, voxel_fractions, y_extent)
 
 

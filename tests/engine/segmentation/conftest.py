@@ -6,9 +6,9 @@ from dataclasses import dataclass
 import numpy as np
 import pytest
 
-from engine.dxa import DxaScan, coronal_geometry
-from engine.geometry import Geometry
-from engine.image import Image
+from intus.engine.dxa import DxaScan, coronal_geometry
+from intus.engine.geometry import Geometry
+from intus.engine.image import Image
 
 # truth classes (HIT): 0 E, 1 BT, 2 LT, 3 SAT, 4 IMVAT
 E, BT, LT, SAT, IMVAT = 0, 1, 2, 3, 4
@@ -198,9 +198,9 @@ class Demo:
 @pytest.fixture(scope="session")
 def demo(tmp_path_factory) -> Demo:
     """The demo study (seed 0) written once per session, loaded back, with its truth."""
-    from engine.demo import make_demo_study
-    from engine.io.nifti import read_labels
-    from engine.study import Study
+    from intus.engine.demo import make_demo_study
+    from intus.engine.io.nifti import read_labels
+    from intus.engine.study import Study
 
     folder = tmp_path_factory.mktemp("demo") / "study"
     make_demo_study(folder, seed=0)

@@ -4,11 +4,11 @@ from datetime import datetime
 import numpy as np
 import pytest
 
-from engine.dxa import DxaScan
-from engine.errors import InputError, JobCancelled
-from engine.image import Image
-from engine.jobs import CancelToken
-from engine.segmentation.dxa import dxa_masks, dxa_masks_job
+from intus.engine.dxa import DxaScan
+from intus.engine.errors import InputError, JobCancelled
+from intus.engine.image import Image
+from intus.engine.jobs import CancelToken
+from intus.engine.segmentation.dxa import dxa_masks, dxa_masks_job
 
 from .conftest import make_dxa_phantom
 
@@ -111,7 +111,7 @@ def test_explicit_threshold(dxa_phantom):
     thr = 0.5 * float(np.median(scan.soft.array[0][dxa_phantom.body]))
     a = dxa_masks(scan, body_threshold=thr, max_hole_mm2=0, body_keep_fraction=0).array[0]
     expect = scan.soft.array[0] > thr
-    from engine.segmentation.dxa import remove_small_components
+    from intus.engine.segmentation.dxa import remove_small_components
 
     expect, _ = remove_small_components(expect, 50)
     assert np.array_equal(a > 0, expect)
@@ -144,7 +144,7 @@ def test_job_progress_and_cancel(dxa_phantom):
     def cancel_at_first(f, m):
         tok.cancel()
 
-    from engine.jobs import Progress
+    from intus.engine.jobs import Progress
 
     with pytest.raises(JobCancelled):
         dxa_masks(dxa_phantom.scan, progress=Progress(cancel_at_first), cancel=tok)

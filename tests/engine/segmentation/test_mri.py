@@ -3,10 +3,10 @@ import json
 import numpy as np
 import pytest
 
-from engine.errors import InputError, JobCancelled
-from engine.geometry import Geometry, canonical_view
-from engine.image import Image
-from engine.segmentation.mri import (MriSegParams, fcm_membership, fuzzy_cmeans_1d, n4_bias_field,
+from intus.engine.errors import InputError, JobCancelled
+from intus.engine.geometry import Geometry, canonical_view
+from intus.engine.image import Image
+from intus.engine.segmentation.mri import (MriSegParams, fcm_membership, fuzzy_cmeans_1d, n4_bias_field,
                                      segment_mri, segment_mri_job)
 
 from .conftest import BT, IMVAT, LT, SAT
@@ -192,7 +192,7 @@ def test_demo_lungs_empty_and_no_skin_label(demo, demo_result):
 
 
 def test_cancel_inside_n4(mri_phantom):
-    from engine.jobs import CancelToken, Progress
+    from intus.engine.jobs import CancelToken, Progress
 
     tok = CancelToken()
     seen = []

@@ -4,12 +4,12 @@ import sys
 import numpy as np
 import pytest
 
-from engine.errors import InputError, ModelError
-from engine.geometry import Geometry
-from engine.image import Image
-from engine.labels import LabelTable
-from engine.segmentation import segment
-from engine.segmentation.nnunet import (_ras_reorient, label_table_from_dataset, load_model_folder,
+from intus.engine.errors import InputError, ModelError
+from intus.engine.geometry import Geometry
+from intus.engine.image import Image
+from intus.engine.labels import LabelTable
+from intus.engine.segmentation import segment
+from intus.engine.segmentation.nnunet import (_ras_reorient, label_table_from_dataset, load_model_folder,
                                         nnunet_job, predict_nnunet)
 
 DATASET = {

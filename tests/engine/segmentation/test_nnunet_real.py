@@ -20,15 +20,15 @@ import sys
 import numpy as np
 import torch
 
-from engine.geometry import Geometry
-from engine.image import Image
-from engine.labels import LabelMap
-from engine.segmentation import segment
-from engine.segmentation.nnunet import nnunet_job
+from intus.engine.geometry import Geometry
+from intus.engine.image import Image
+from intus.engine.labels import LabelMap
+from intus.engine.segmentation import segment
+from intus.engine.segmentation.nnunet import nnunet_job
 
 import pytest
 
-from engine.errors import ModelError
+from intus.engine.errors import ModelError
 
 from .nnunet_tiny import DATASET, PRIMUS, SHAPE, SPACING_IJK, expected_labels, plans, write_model
 

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import numpy as np
 
-from engine.segmentation.provenance import jsonable, make_provenance, software_version
+from intus.engine.segmentation.provenance import jsonable, make_provenance, software_version
 
 
 @dataclass

@@ -2,10 +2,10 @@
 import numpy as np
 import pytest
 
-from engine.errors import InputError
-from engine.image import Image
-from engine.study import Study
-from engine.segmentation import METHODS, default_method, segment, segment_job
+from intus.engine.errors import InputError
+from intus.engine.image import Image
+from intus.engine.study import Study
+from intus.engine.segmentation import METHODS, default_method, segment, segment_job
 
 from .conftest import make_mri_phantom
 

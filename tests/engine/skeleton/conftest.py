@@ -3,9 +3,9 @@ from __future__ import annotations
 
 import pytest
 
-from engine.skeleton.bsm import BsmModel, default_bsm
-from engine.skeleton.data import load_rajagopal
-from engine.skeleton.osim import OsimModel
+from intus.engine.skeleton.bsm import BsmModel, default_bsm
+from intus.engine.skeleton.data import load_rajagopal
+from intus.engine.skeleton.osim import OsimModel
 
 
 @pytest.fixture(scope="session")
@@ -31,7 +31,7 @@ def anny():
     """The shared Anny body model."""
     import torch
 
-    from engine.body.anny_model import anny_model
+    from intus.engine.body.anny_model import anny_model
 
     torch.set_num_threads(min(2, torch.get_num_threads()))
     return anny_model()
@@ -40,6 +40,6 @@ def anny():
 @pytest.fixture(scope="session")
 def rig(anny):
     """The rig of a tall, fairly heavy male Anny (skin and skeleton on one tree)."""
-    from engine.skeleton.rig import build_rig
+    from intus.engine.skeleton.rig import build_rig
 
     return build_rig(anny, {"gender": 0.1, "height": 0.7, "weight": 0.6, "muscle": 0.55, "age": 0.8})

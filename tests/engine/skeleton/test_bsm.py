@@ -6,11 +6,11 @@ import pytest
 import torch
 from scipy.spatial.transform import Rotation
 
-from engine.errors import ModelError
-from engine.skeleton.bsm import (BSM_BONES, EXTRA_LIMITS, POSE_DOF, ROOT_TRANSLATION, SPINE_LEVELS,
+from intus.engine.errors import ModelError
+from intus.engine.skeleton.bsm import (BSM_BONES, EXTRA_LIMITS, POSE_DOF, ROOT_TRANSLATION, SPINE_LEVELS,
                                  pose_from_dict)
-from engine.skeleton.geometry import load_bone_meshes
-from engine.skeleton.kinematics import fk
+from intus.engine.skeleton.geometry import load_bone_meshes
+from intus.engine.skeleton.kinematics import fk
 
 
 def _rz(a):

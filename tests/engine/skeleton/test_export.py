@@ -12,13 +12,13 @@ import numpy as np
 import pytest
 import torch
 
-from engine.errors import InputError
-from engine.io.mesh import read_mesh
-from engine.skeleton.bsm import POSE_DOF
-from engine.skeleton.export import (euler_from_matrix, export_skeleton, read_mot, write_bone_meshes, write_glb,
+from intus.engine.errors import InputError
+from intus.engine.io.mesh import read_mesh
+from intus.engine.skeleton.bsm import POSE_DOF
+from intus.engine.skeleton.export import (euler_from_matrix, export_skeleton, read_mot, write_bone_meshes, write_glb,
                                     write_mot)
-from engine.skeleton.kinematics import fk, tree_from_osim
-from engine.skeleton.osim import euler_xyz, load_osim
+from intus.engine.skeleton.kinematics import fk, tree_from_osim
+from intus.engine.skeleton.osim import euler_xyz, load_osim
 
 
 @pytest.fixture(scope="module")

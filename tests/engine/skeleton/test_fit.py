@@ -5,10 +5,10 @@ import numpy as np
 import pytest
 import torch
 
-from engine.errors import InputError, JobCancelled
-from engine.jobs import CancelToken
-from engine.mesh import Mesh
-from engine.skeleton.fit import COORDS, FitOptions, fit_sequence, fit_to_mesh
+from intus.engine.errors import InputError, JobCancelled
+from intus.engine.jobs import CancelToken
+from intus.engine.mesh import Mesh
+from intus.engine.skeleton.fit import COORDS, FitOptions, fit_sequence, fit_to_mesh
 
 #: a pose away from the rest pose (offsets from q_rest, rad / m)
 MOVES = {
@@ -92,7 +92,7 @@ def test_bad_targets_and_cancel(rig):
 
 
 def test_lm_residuals_square_to_the_energy(rig):
-    from engine.skeleton.fit import _Problem, _initial_q, regressed_joints
+    from intus.engine.skeleton.fit import _Problem, _initial_q, regressed_joints
 
     _, v, joints = _pose(rig, MOVES)
     rng = np.random.default_rng(2)

@@ -6,8 +6,8 @@ import pytest
 import torch
 from scipy.interpolate import CubicSpline
 
-from engine.errors import ModelError
-from engine.skeleton.functions import (Constant, LinearFunction, MultiplierFunction, NaturalCubicSpline,
+from intus.engine.errors import ModelError
+from intus.engine.skeleton.functions import (Constant, LinearFunction, MultiplierFunction, NaturalCubicSpline,
                                        PiecewiseLinearFunction, PolynomialFunction, SimmSpline)
 
 

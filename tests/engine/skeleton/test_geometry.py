@@ -4,10 +4,10 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from engine.skeleton.data import rajagopal_geometry_dir
-from engine.skeleton.geometry import (OPENSIM_TO_LPS, load_bone_meshes, lps_to_opensim, opensim_to_lps,
+from intus.engine.skeleton.data import rajagopal_geometry_dir
+from intus.engine.skeleton.geometry import (OPENSIM_TO_LPS, load_bone_meshes, lps_to_opensim, opensim_to_lps,
                                       opensim_to_lps_matrix, pose_vertices, read_mesh_arrays, world_meshes)
-from engine.skeleton.kinematics import as_tree, fk
+from intus.engine.skeleton.kinematics import as_tree, fk
 
 
 def _ply_face_sizes(path) -> list[int]:

@@ -5,9 +5,9 @@ import numpy as np
 import pytest
 import torch
 
-from engine.errors import ModelError
-from engine.skeleton.data import rajagopal_osim_path
-from engine.skeleton.kinematics import as_tree, fk, marker_positions
+from intus.engine.errors import ModelError
+from intus.engine.skeleton.data import rajagopal_osim_path
+from intus.engine.skeleton.kinematics import as_tree, fk, marker_positions
 
 
 def _random_poses(tree, n: int, seed: int) -> np.ndarray:

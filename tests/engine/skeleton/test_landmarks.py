@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from engine.skeleton.landmarks import TIE_MM, _best, _build, _ranked, anny_landmarks, build_anny_landmarks
+from intus.engine.skeleton.landmarks import TIE_MM, _best, _build, _ranked, anny_landmarks, build_anny_landmarks
 
 
 def _picks(lms):

@@ -4,7 +4,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from engine.skeleton.lm import levenberg_marquardt, limited_step, torch_threads
+from intus.engine.skeleton.lm import levenberg_marquardt, limited_step, torch_threads
 
 NO_LIMITS = (np.full(2, -np.inf), np.full(2, np.inf))
 

@@ -9,11 +9,11 @@ import pytest
 import torch
 from scipy.spatial.transform import Rotation
 
-from engine.errors import InputError, ModelError
-from engine.skeleton.data import rajagopal_osim_path
-from engine.skeleton.functions import LinearFunction, SimmSpline
-from engine.skeleton.kinematics import fk
-from engine.skeleton.osim import euler_xyz, load_osim
+from intus.engine.errors import InputError, ModelError
+from intus.engine.skeleton.data import rajagopal_osim_path
+from intus.engine.skeleton.functions import LinearFunction, SimmSpline
+from intus.engine.skeleton.kinematics import fk
+from intus.engine.skeleton.osim import euler_xyz, load_osim
 
 
 def test_rajagopal_counts_and_names(rajagopal):

@@ -5,9 +5,9 @@ import numpy as np
 import pytest
 import torch
 
-from engine.skeleton.landmarks import LANDMARKS, anny_landmarks, build_anny_landmarks
-from engine.mesh import winding_numbers
-from engine.skeleton.placement import (JOINT_TARGETS, SOFT_TISSUE_MM, joint_centres, place_skeleton,
+from intus.engine.skeleton.landmarks import LANDMARKS, anny_landmarks, build_anny_landmarks
+from intus.engine.mesh import winding_numbers
+from intus.engine.skeleton.placement import (JOINT_TARGETS, SOFT_TISSUE_MM, joint_centres, place_skeleton,
                                        rotation_between)
 
 #: shapes spanning Anny's adult phenotypes (gender 0 male .. 1 female)
@@ -145,7 +145,7 @@ def test_rotation_between_is_the_smallest_rotation():
 
 def _ik_energy(sk, q):
     """The rest-pose IK's energy (its residuals and limit term) of skeleton ``sk`` at ``q``."""
-    from engine.skeleton.placement import _IK_WEIGHTS, _ik_problem, _scaled_tree, generic_skeleton
+    from intus.engine.skeleton.placement import _IK_WEIGHTS, _ik_problem, _scaled_tree, generic_skeleton
 
     g = generic_skeleton()
     residuals, lo, hi, _ = _ik_problem(_scaled_tree(g, sk.scales), g, sk.centres, sk.scales)
@@ -176,8 +176,8 @@ def test_rest_pose_ik_converges_to_a_minimum(rig):
     assert sk.ik_residual_mm < 11.0
     # the thorax, the lumbar twist and the shoulder blades stay near neutral (without their
     # prior the minimum pitched the thorax to 45 deg and slid the scapulae to their limits)
-    from engine.skeleton.bsm import POSE_DOF
-    from engine.skeleton.placement import _IK_NEUTRAL
+    from intus.engine.skeleton.bsm import POSE_DOF
+    from intus.engine.skeleton.placement import _IK_NEUTRAL
 
     neutral = [i for i, c in enumerate(POSE_DOF) if c.startswith(_IK_NEUTRAL)]
     assert np.abs(sk.q_rest[neutral]).max() < 0.2
@@ -188,9 +188,9 @@ def test_scaled_scapulae_sit_where_the_scaled_thorax_puts_them():
     thorax, rest at q = 0 on the scaled ellipsoid at the scaled generic contact, unturned: the
     acromions are the generic ones scaled per axis about the thorax (before, the ellipsoid
     joint slid each scapula to the point with the generic normal, ~S^2 out along the width)."""
-    from engine.skeleton.bsm import POSE_DOF
-    from engine.skeleton.kinematics import fk
-    from engine.skeleton.placement import _scaled_tree, generic_skeleton
+    from intus.engine.skeleton.bsm import POSE_DOF
+    from intus.engine.skeleton.kinematics import fk
+    from intus.engine.skeleton.placement import _scaled_tree, generic_skeleton
 
     g = generic_skeleton()
     s_thorax = np.array([0.9, 0.88, 1.3])

@@ -4,9 +4,9 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from engine.skeleton.bsm import POSE_DOF
-from engine.skeleton.kinematics import fk
-from engine.skeleton.rig import N_Q, CompiledTree, rig_vertex_subset
+from intus.engine.skeleton.bsm import POSE_DOF
+from intus.engine.skeleton.kinematics import fk
+from intus.engine.skeleton.rig import N_Q, CompiledTree, rig_vertex_subset
 
 
 def _posed(rig, values):

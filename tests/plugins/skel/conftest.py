@@ -16,7 +16,7 @@ BODY_SHAPE = {"gender": 0.8, "age": 0.8, "muscle": 0.4, "weight": 0.7, "height":
 def anny():
     import torch
 
-    from engine.body.anny_model import anny_model
+    from intus.engine.body.anny_model import anny_model
 
     torch.set_num_threads(min(2, torch.get_num_threads()))
     return anny_model()
@@ -48,6 +48,6 @@ def human_standin(anny, tmp_path_factory):
 
 @pytest.fixture(scope="session")
 def human_skel(human_standin):
-    from plugins.skel.published import PublishedSkel
+    from intus.plugins.skel.published import PublishedSkel
 
     return PublishedSkel(human_standin.path)

@@ -44,8 +44,8 @@ from scipy.optimize import nnls
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
-from engine.skeleton.bsm import BSM_BONES, POSE_DOF
-from engine.skeleton.placement import rotation_between
+from intus.engine.skeleton.bsm import BSM_BONES, POSE_DOF
+from intus.engine.skeleton.placement import rotation_between
 
 #: the template's phenotype (an adult: Anny's adult ages are 0.77-0.83)
 TEMPLATE_SHAPE = {"gender": 0.5, "age": 0.8, "muscle": 0.5, "weight": 0.5, "height": 0.5, "proportions": 0.5}
@@ -80,7 +80,7 @@ class Standin:
 
 
 def _anny_rest_m(model: Any, shapes: list[Mapping[str, float]]) -> NDArray[np.float64]:
-    from engine.skeleton.geometry import lps_to_opensim
+    from intus.engine.skeleton.geometry import lps_to_opensim
 
     s = torch.cat([model.shape_from_dict(dict(x)) for x in shapes])
     with torch.no_grad():
@@ -122,9 +122,9 @@ def _joint_regressor(template: NDArray, rests: list[NDArray], joints: list[NDArr
 
 def build_standin(model: Any, path: Path, *, samples: int = 48, reduction: float = 0.5, seed: int = 0) -> Standin:
     """Write the stand-in pickle to ``path`` (see the module docstring); a few seconds."""
-    from engine.skeleton.kinematics import fk
-    from engine.skeleton.rig import build_rig
-    from engine.surface import _decimate
+    from intus.engine.skeleton.kinematics import fk
+    from intus.engine.skeleton.rig import build_rig
+    from intus.engine.surface import _decimate
 
     rng = np.random.default_rng(seed)
     rigs = [build_rig(model, TEMPLATE_SHAPE)] + [build_rig(model, s) for s in REGRESSOR_SHAPES]

@@ -7,13 +7,13 @@ import numpy as np
 import pytest
 import torch
 
-from engine.body.model import WorldTransform
-from engine.errors import InputError, JobCancelled, ModelError
-from engine.jobs import CancelToken, Progress
-from engine.predictors import Predictor, Registry, _validate
-from engine.skeleton.osim import load_osim
-from plugins.skel import SkelPredictor, export_result
-from engine.mesh import winding_numbers
+from intus.engine.body.model import WorldTransform
+from intus.engine.errors import InputError, JobCancelled, ModelError
+from intus.engine.jobs import CancelToken, Progress
+from intus.engine.predictors import Predictor, Registry, _validate
+from intus.engine.skeleton.osim import load_osim
+from intus.plugins.skel import SkelPredictor, export_result
+from intus.engine.mesh import winding_numbers
 
 from .conftest import BODY_SHAPE as SHAPE
 

@@ -8,12 +8,12 @@ import pytest
 import torch  # noqa: E402
 import body_models  # noqa: F401,E402  (in the dev extra: fails, does not skip, where it is missing)
 
-from engine.errors import InputError  # noqa: E402
-from engine.jobs import CancelToken, Progress  # noqa: E402
-from engine.skeleton.bsm import BSM_BONES, POSE_DOF  # noqa: E402
-from engine.skeleton.geometry import opensim_to_lps  # noqa: E402
-from plugins.skel import SkelPredictor  # noqa: E402
-from plugins.skel.published import AXIS_END, WIDTH_PAIR, PublishedSkel, pose_vector, validate_pickle  # noqa: E402
+from intus.engine.errors import InputError  # noqa: E402
+from intus.engine.jobs import CancelToken, Progress  # noqa: E402
+from intus.engine.skeleton.bsm import BSM_BONES, POSE_DOF  # noqa: E402
+from intus.engine.skeleton.geometry import opensim_to_lps  # noqa: E402
+from intus.plugins.skel import SkelPredictor  # noqa: E402
+from intus.plugins.skel.published import AXIS_END, WIDTH_PAIR, PublishedSkel, pose_vector, validate_pickle  # noqa: E402
 
 from .skel_standin import TETRA_JOINTS, write_tetra_standin  # noqa: E402
 
@@ -127,7 +127,7 @@ def test_predictor_runs_the_published_model(standin):
 
 
 def test_fit_recovers_a_posed_shaped_body(standin):
-    from plugins.skel.published import fit_to_vertices
+    from intus.plugins.skel.published import fit_to_vertices
 
     _, _, skel = standin
     pose = {"knee_angle_r": -0.5, "hip_flexion_l": 0.4, "elbow_flexion_r": 0.7, "lumbar_extension": 0.1}

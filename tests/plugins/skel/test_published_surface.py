@@ -11,12 +11,12 @@ import torch
 
 import body_models  # noqa: F401  (in the dev extra: fails, does not skip, where it is missing)
 
-from engine.errors import InputError
-from engine.jobs import CancelToken, Progress
-from engine.mesh import winding_numbers
-from engine.skeleton.geometry import opensim_to_lps
-from plugins.skel import SkelPredictor
-from plugins.skel.published import check_surface, fit_to_surface
+from intus.engine.errors import InputError
+from intus.engine.jobs import CancelToken, Progress
+from intus.engine.mesh import winding_numbers
+from intus.engine.skeleton.geometry import opensim_to_lps
+from intus.plugins.skel import SkelPredictor
+from intus.plugins.skel.published import check_surface, fit_to_surface
 
 from .conftest import BODY_SHAPE as SHAPE
 from .skel_standin import TEMPLATE_SHAPE
