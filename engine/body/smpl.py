@@ -5,8 +5,9 @@ A file holds ``v_template`` (N, 3), ``shapedirs`` (N, 3, S), ``posedirs`` (N, 3,
 (2, J; row 0 the parent of each joint, the root's being -1 or 2**32 - 1) and ``f`` (F, 3),
 in metres, in a ``.npz`` archive or a Python 2/3 pickle. The published pickles store some
 arrays as ``chumpy`` objects and ``J_regressor`` as a scipy sparse matrix; they are read
-without chumpy by a restricted unpickler that only builds numpy / scipy.sparse objects and
-turns chumpy nodes into plain arrays (no code from the file runs).
+without chumpy by :func:`engine.io.safe_pickle.load_pickle`, which only builds numpy /
+scipy.sparse objects and inert stand-ins for chumpy nodes, turned into plain arrays here (no
+code from the file runs).
 
 Pose blend shapes: ``P = 9 (J - 1)`` -> SMPL rotation-matrix features; ``P = 4 (J - 1) + 1``
 -> STAR quaternion features (plus ``betas[1]``). The files are licensed by their authors and
@@ -17,10 +18,6 @@ faces +Z), metres; :data:`SMPL_TO_LPS` maps it to LPS mm.
 """
 from __future__ import annotations
 
-import builtins
-import copyreg
-import importlib
-import pickle
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -30,6 +27,7 @@ import torch
 from numpy.typing import NDArray
 
 from ..errors import InputError, ModelError, UnsupportedFormatError
+from ..io.safe_pickle import InertNode, load_pickle
 from .lbs import lbs
 from .model import BodyModel, WorldTransform
 
@@ -86,71 +84,24 @@ _SMPL_LANDMARKS = {
 }
 
 
-# -- chumpy-free, restricted unpickling ----------------------------------------------------------
+# -- chumpy-free, restricted unpickling (engine.io.safe_pickle) --------------------------------
 
-class _ChumpyNode:
-    """Stands in for a chumpy object: keeps the pickled state, runs no chumpy code."""
-
-    _chumpy_class = "chumpy.Ch"
-
-    def __init__(self, *args: Any, **kwargs: Any) -> None:
-        self.__dict__["_args"] = args
-
-    def __setstate__(self, state: Any) -> None:
-        if isinstance(state, dict):
-            self.__dict__.update(state)
-        else:
-            self.__dict__["_state"] = state
-
-
-_CHUMPY_STUBS: dict[str, type] = {}
-_SAFE_BUILTINS = {"object", "set", "frozenset", "slice", "tuple", "list", "dict", "complex",
-                  "bytearray", "bytes", "int", "float", "bool", "str", "range"}
-
-
-class _SafeUnpickler(pickle.Unpickler):
-    """Builds only numpy, scipy.sparse and plain Python objects; chumpy -> :class:`_ChumpyNode`."""
-
-    def find_class(self, module: str, name: str) -> Any:
-        if module.startswith("chumpy"):
-            key = f"{module}.{name}"
-            if key not in _CHUMPY_STUBS:
-                _CHUMPY_STUBS[key] = type(name, (_ChumpyNode,), {"_chumpy_class": key})
-            return _CHUMPY_STUBS[key]
-        if module.startswith("scipy.sparse"):
-            import scipy.sparse
-
-            # old pickles name scipy.sparse.csc / .csr, moved to private modules in scipy 1.8
-            if hasattr(scipy.sparse, name):
-                return getattr(scipy.sparse, name)
-            return getattr(importlib.import_module(module), name)
-        if module == "numpy" or module.startswith("numpy."):
-            return getattr(importlib.import_module(module), name)
-        if module in ("copy_reg", "copyreg") and name in ("_reconstructor", "__newobj__"):
-            return getattr(copyreg, name)
-        if module in ("__builtin__", "builtins") and name in _SAFE_BUILTINS:
-            return getattr(builtins, name)
-        if module == "_codecs" and name == "encode":  # bytes in protocol-2 pickles
-            import codecs
-
-            return codecs.encode
-        raise pickle.UnpicklingError(f"refusing to load {module}.{name} from a model pickle")
-
-
-def _to_array(value: Any, key: str, path: Path) -> NDArray:
+def _to_array(value: Any, key: str, path: Path, depth: int = 0) -> NDArray:
     """Resolve chumpy nodes / sparse matrices / arrays to a dense numpy array."""
-    if isinstance(value, _ChumpyNode):
+    if isinstance(value, InertNode):  # a chumpy node, kept as its pickled state
+        if depth > 32:  # chumpy graphs are shallow; a cycle or a deep chain is a crafted file
+            raise UnsupportedFormatError(f"{key}: chumpy objects nested too deeply in the model file", path)
         d = value.__dict__
-        if value._chumpy_class.endswith("Select") and "a" in d and "idxs" in d:
-            a = _to_array(d["a"], key, path)
+        if value._stub_of.endswith("Select") and "a" in d and "idxs" in d:
+            a = _to_array(d["a"], key, path, depth + 1)
             out = a.ravel()[np.asarray(d["idxs"]).ravel()]
             shape = d.get("preferred_shape")
             return out.reshape(tuple(shape)) if shape is not None else out
         for attr in ("x", "r", "_data", "a", "_state"):
             if attr in d:
-                return _to_array(d[attr], key, path)
+                return _to_array(d[attr], key, path, depth + 1)
         raise UnsupportedFormatError(f"{key}: unsupported chumpy object "
-                                     f"{value._chumpy_class} in the model file", path)
+                                     f"{value._stub_of} in the model file", path)
     if hasattr(value, "toarray"):
         return np.asarray(value.toarray())
     return np.asarray(value)
@@ -169,13 +120,7 @@ def _read_raw(path: Path) -> dict[str, Any]:
         except (OSError, EOFError) as exc:
             raise InputError(f"cannot read the .npz body model ({exc})", path) from exc
     if suffix in (".pkl", ".pickle"):
-        try:
-            with open(path, "rb") as fh:
-                data = _SafeUnpickler(fh, encoding="latin1").load()
-        except pickle.UnpicklingError as exc:
-            raise UnsupportedFormatError(f"not a body-model pickle ({exc})", path) from exc
-        except (EOFError, AttributeError, ImportError, ValueError, TypeError) as exc:
-            raise InputError(f"cannot read the body-model pickle ({exc})", path) from exc
+        data = load_pickle(path, stub_modules=("chumpy",))
         if not isinstance(data, dict):
             raise UnsupportedFormatError(f"the pickle holds a {type(data).__name__}, "
                                          "expected a dict of model arrays", path)

@@ -10,14 +10,25 @@ The image reaches nnU-Net as its reader would give it: Intus arrays ``[k, j, i]`
 NIfTI voxel order transposed, which is what ``SimpleITKIO`` and ``NibabelIO`` produce for
 a NIfTI file written from the same image; for a model trained with
 ``NibabelIOWithReorient`` the array is reoriented to RAS first and the result back.
+
+A model folder runs no code of its own: nnU-Net reads checkpoints with
+``torch.load(weights_only=False)`` (a checkpoint is a pickle, which may name any function);
+Intus reads them itself with ``weights_only=True`` (tensors, plain containers and the numpy
+scalars / arrays of nnU-Net's training log, :func:`load_checkpoint`) and hands nnU-Net the
+loaded dicts. The classes ``plans.json`` names for the network (nnU-Net imports and calls
+them) must come from ``dynamic_network_architectures`` / ``nnunetv2`` (the network) and
+``torch.nn`` / ``dynamic_network_architectures`` (its building blocks), and be classes.
 """
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
+import re
+import threading
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Iterator
 
 import numpy as np
 from numpy.typing import NDArray
@@ -152,6 +163,109 @@ def _import_predictor():
     return nnUNetPredictor
 
 
+#: packages whose classes plans.json may name: the network, and what it is built from
+NETWORK_PACKAGES = ("dynamic_network_architectures.", "nnunetv2.")
+BLOCK_PACKAGES = ("torch.nn.", "dynamic_network_architectures.")
+
+
+def _checkpoint_globals() -> list[Any]:
+    """What ``torch.load(weights_only=True)`` must also build for nnU-Net checkpoints: the
+    numpy scalars and arrays of the training log (``logging``, ``_best_ema``), from the one
+    model-file allow-list (:func:`engine.io.safe_pickle.allowed_globals`), and numpy's
+    numeric / string dtype classes (no object dtype)."""
+    from ..io.safe_pickle import allowed_globals
+
+    out: list[Any] = [(obj, f"{m}.{n}") for (m, n), obj in allowed_globals(with_scipy=False).items()
+                      if m.split(".")[0] == "numpy"]
+    return out + [type(np.dtype(c)) for c in "?bBhHiIlLqQefdgFDGUS"]
+
+
+def load_checkpoint(path: str | Path) -> dict[str, Any]:
+    """Read an nnU-Net checkpoint with ``torch.load(weights_only=True)`` on the CPU.
+
+    Raises :class:`ModelError` naming the file, and the refused global when the file names
+    code (a crafted or foreign checkpoint); the file's code never runs."""
+    import torch
+
+    path = Path(path)
+    try:
+        with torch.serialization.safe_globals(_checkpoint_globals()):
+            ck = torch.load(path, map_location=torch.device("cpu"), weights_only=True)
+    except Exception as e:  # noqa: BLE001 - UnpicklingError, RuntimeError (bad zip), EOFError, ...
+        refused = re.search(r"GLOBAL (\S+)", str(e))
+        if refused:
+            raise ModelError(f"{path}: refusing to load {refused.group(1)} from this checkpoint: an nnU-Net "
+                             "checkpoint may hold only tensors, numbers and plain containers, and this one "
+                             "names other code, which loading it would run (use the model's original files)"
+                             ) from None
+        raise ModelError(f"{path}: cannot read the nnU-Net checkpoint ({type(e).__name__}: "
+                         f"{str(e).splitlines()[0] if str(e) else ''})") from None
+    if not isinstance(ck, dict) or not {"network_weights", "trainer_name", "init_args"} <= set(ck):
+        raise ModelError(f"{path}: not an nnU-Net v2 checkpoint (needs network_weights, trainer_name, init_args)")
+    return ck
+
+
+def _check_architecture(model: NnunetModel, configuration: str) -> None:
+    """Refuse a plans.json whose network or building blocks are not classes of the trusted
+    packages (nnU-Net imports every named object and calls the network with keyword
+    arguments from the file). Importing those packages' modules is what nnU-Net does too."""
+    import pydoc
+
+    from nnunetv2.utilities.plans_handling.plans_handler import PlansManager  # type: ignore
+
+    try:
+        cm = PlansManager(model.plans).get_configuration(configuration)
+        names = [("network", cm.network_arch_class_name, NETWORK_PACKAGES)]
+        kwargs = cm.network_arch_init_kwargs
+        names += [(k, kwargs[k], BLOCK_PACKAGES) for k in cm.network_arch_init_kwargs_req_import
+                  if kwargs.get(k) is not None]
+    except (KeyError, TypeError, AttributeError, ValueError) as e:
+        raise ModelError(f"{model.folder}: plans.json has no usable configuration {configuration!r} ({e})") from e
+    for what, name, packages in names:
+        if not isinstance(name, str) or not name.startswith(packages):
+            raise ModelError(f"{model.folder}: plans.json names {name!r} as the {what}, outside "
+                             f"{' / '.join(p.rstrip('.') for p in packages)}: Intus runs only nnU-Net's own "
+                             "network classes (a model folder that names other code is refused)")
+        obj = pydoc.locate(name)
+        if not isinstance(obj, type):
+            raise ModelError(f"{model.folder}: plans.json names {name!r} as the {what}, which is not a class "
+                             "of the installed packages")
+
+
+_NNUNET_IO = threading.Lock()
+
+
+@contextlib.contextmanager
+def _nnunet_reads(checkpoints: dict[Path, dict[str, Any]]) -> Iterator[None]:
+    """While nnU-Net initialises its predictor, its ``torch.load`` returns the checkpoints
+    Intus already read with :func:`load_checkpoint` (by path) and reads any other file the
+    same safe way; nnU-Net's own ``weights_only=False`` never applies. The rest of ``torch``
+    is unchanged for that module. An nnU-Net that loads checkpoints some other way is refused."""
+    import torch
+    from nnunetv2.inference import predict_from_raw_data as mod  # type: ignore
+
+    if getattr(mod, "torch", None) is not torch:
+        raise ModelError("the installed nnunetv2 loads checkpoints in a way Intus cannot check (it could run "
+                         f"code from the model folder); {INSTALL_HINT}")
+    loaded = {p.resolve(): ck for p, ck in checkpoints.items()}
+
+    class SafeTorch:
+        def __getattr__(self, name: str) -> Any:
+            return getattr(torch, name)
+
+        @staticmethod
+        def load(f: Any, *args: Any, **kwargs: Any) -> Any:
+            p = Path(f).resolve()
+            return loaded[p] if p in loaded else load_checkpoint(p)
+
+    with _NNUNET_IO:
+        mod.torch = SafeTorch()
+        try:
+            yield
+        finally:
+            mod.torch = torch
+
+
 def _missing_package(e: BaseException) -> str | None:
     """The top-level package a failed import lacked: an ``ImportError`` itself, or one that
     ``pydoc.locate`` (how nnU-Net finds network classes) wrapped in ``ErrorDuringImport``."""
@@ -210,7 +324,14 @@ def predict_nnunet(image: Image, model_folder: str | Path, *, folds: list[str] |
     if device == "auto":
         device = "cuda" if torch.cuda.is_available() else "cpu"
     progress(0.05, "loading the nnU-Net model")
+    paths = [model.folder / f"fold_{f}" / model.checkpoint for f in use]
+    checkpoints = {p: load_checkpoint(p) for p in paths}  # before nnU-Net sees the folder
+    init_args = checkpoints[paths[0]]["init_args"]
+    configuration = init_args.get("configuration") if isinstance(init_args, dict) else None
+    if not isinstance(configuration, str):
+        raise ModelError(f"{model.folder}: the checkpoint names no configuration (init_args['configuration'])")
     try:
+        _check_architecture(model, configuration)
         import inspect
 
         kw: dict[str, Any] = {"tile_step_size": tile_step_size, "use_gaussian": True,
@@ -220,9 +341,12 @@ def predict_nnunet(image: Image, model_folder: str | Path, *, folds: list[str] |
         flag = "perform_everything_on_device" if "perform_everything_on_device" in sig else "perform_everything_on_gpu"
         kw[flag] = device == "cuda"
         predictor = predictor_cls(**kw)
-        predictor.initialize_from_trained_model_folder(
-            str(model.folder), use_folds=tuple(int(f) if f.isdigit() else f for f in use),
-            checkpoint_name=model.checkpoint)
+        with _nnunet_reads(checkpoints):
+            predictor.initialize_from_trained_model_folder(
+                str(model.folder), use_folds=tuple(int(f) if f.isdigit() else f for f in use),
+                checkpoint_name=model.checkpoint)
+    except ModelError:
+        raise
     except Exception as e:  # nnU-Net raises plain exceptions of many kinds
         missing = _missing_package(e)
         if missing:  # e.g. timm, for the transformer architectures (Primus, EVA)

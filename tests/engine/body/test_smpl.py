@@ -11,7 +11,7 @@ from scipy.spatial.transform import Rotation
 from intus.engine.body.smpl import SMPL_TO_LPS, SmplModel, load_smpl_file
 from intus.engine.errors import InputError, ModelError, UnsupportedFormatError
 
-from .smpl_standin import SMPL_PARENTS, standin_arrays, write_npz, write_pkl
+from .smpl_standin import SMPL_PARENTS, _FakeChumpy, standin_arrays, write_npz, write_pkl
 
 
 def _subtree(root: int) -> set[int]:
@@ -156,3 +156,34 @@ def test_bad_files_are_refused_with_clear_errors(tmp_path):
     (tmp_path / "m.obj").write_text("v 0 0 0\n")
     with pytest.raises(UnsupportedFormatError):
         load_smpl_file(tmp_path / "m.obj")
+
+
+def test_numpy_and_chumpy_paths_run_no_code(tmp_path):
+    """The hole of the old unpickler (any ``numpy.*`` global): numpy's test helper
+    ``runstring`` exec()s its argument. Refused before it runs, wherever it sits in the file;
+    a cyclic chumpy graph is refused too (no unbounded recursion)."""
+    from numpy.testing._private.utils import runstring
+
+    marker = tmp_path / "ran"
+
+    class Evil:
+        def __reduce__(self):
+            return runstring, (f"open({str(marker)!r}, 'w').close()", {})
+
+    a = standin_arrays()
+    good = write_pkl(tmp_path / "good.pkl", a)
+    for protocol in (0, 2, 5):
+        path = tmp_path / f"evil{protocol}.pkl"
+        path.write_bytes(pickle.dumps({**a, "posedirs": [Evil()]}, protocol=protocol))
+        with pytest.raises(UnsupportedFormatError, match="numpy.testing._private.utils.runstring") as err:
+            load_smpl_file(path)
+        assert str(path) in str(err.value)
+        assert not marker.exists()
+    assert load_smpl_file(good).parents == SMPL_PARENTS  # the same arrays, legitimately pickled
+    with _FakeChumpy() as (Ch, _):
+        node = Ch(None)
+        node.x = node  # pickled through the memo: a node that is its own value
+        cyclic = tmp_path / "cyclic.pkl"
+        cyclic.write_bytes(pickle.dumps({**a, "shapedirs": node}, protocol=2))
+    with pytest.raises(UnsupportedFormatError, match="nested too deeply"):
+        load_smpl_file(cyclic)

@@ -89,3 +89,77 @@ def test_model_needing_timm_fails_clearly_without_it(tmp_path, monkeypatch):
     with pytest.raises(ModelError, match="needs the Python package 'timm'") as err:
         segment(img, "nnunet", model_folder=folder, device="cpu")
     assert str(folder) in str(err.value)
+
+
+def _tiny_image():
+    k, j, i = np.meshgrid(*(np.arange(n) for n in SHAPE), indexing="ij")
+    a = (1.5 + 0.4 * np.sin(i / 3.0) * np.cos(j / 5.0) + 0.02 * k).astype(np.float32)
+    return Image(a, Geometry(spacing=SPACING_IJK), "tiny")
+
+
+class _Payload:
+    """Unpickles as os.system(...): what a crafted checkpoint runs under weights_only=False."""
+
+    def __init__(self, marker):
+        self.marker = marker
+
+    def __reduce__(self):
+        import os
+
+        return os.system, (f"touch '{self.marker}'",)
+
+
+def test_checkpoints_are_read_without_running_code(tmp_path, one_torch_thread):
+    """Intus reads checkpoints with weights_only=True and hands them to nnU-Net: a checkpoint
+    with a payload is refused (ModelError naming file and global, no marker written); one
+    with nnU-Net's numpy training log still segments; nnU-Net's torch is restored."""
+    from nnunetv2.inference import predict_from_raw_data
+
+    from intus.engine.segmentation.nnunet import load_checkpoint
+
+    model = write_model(tmp_path / "Dataset990_Tiny" / "nnUNetTrainer__nnUNetPlans__3d_fullres")
+    ck_path = model / "fold_0" / "checkpoint_final.pth"
+    ck = torch.load(ck_path, weights_only=True)
+    marker = tmp_path / "ran"
+    evil = {**ck, "logging": {"payload": _Payload(marker)}}
+    torch.save(evil, ck_path)
+    img = _tiny_image()
+    with pytest.raises(ModelError, match="refusing to load posix.system") as err:
+        segment(img, "nnunet", model_folder=model, device="cpu")
+    assert str(ck_path) in str(err.value) and not marker.exists()
+    with pytest.raises(ModelError, match="refusing"):
+        load_checkpoint(ck_path)
+    assert not marker.exists()
+
+    # what nnU-Net's trainer saves besides the weights: numpy scalars / lists in the log
+    torch.save({**ck, "logging": {"ema_fg_dice": [np.float64(0.5), np.float64(0.7)],
+                                  "dice_per_class_or_region": [[np.float32(0.4), np.float32(0.6)]]},
+                "_best_ema": np.float64(0.7), "current_epoch": 3, "optimizer_state": {"state": {}, "param_groups": []}},
+               ck_path)
+    lm = segment(img, "nnunet", model_folder=model, device="cpu")
+    expected, sure = expected_labels(img.array)
+    inner = np.zeros(SHAPE, bool)
+    inner[1:-1, 1:-1, 1:-1] = True
+    assert np.array_equal(lm.array[sure & inner], expected[sure & inner])
+    assert predict_from_raw_data.torch is torch
+
+
+@pytest.mark.parametrize("field, name, why", [
+    ("network_class_name", "subprocess.Popen", "outside"),
+    ("nonlin", "os.system", "outside"),
+    ("conv_op", "torch.nn.functional.conv3d", "not a class"),
+])
+def test_plans_naming_other_code_are_refused(tmp_path, field, name, why):
+    """plans.json names the classes nnU-Net imports and calls: only nnU-Net's network
+    packages and torch.nn classes pass."""
+    model = write_model(tmp_path / "Dataset990_Tiny" / "nnUNetTrainer__nnUNetPlans__3d_fullres")
+    p = json.loads((model / "plans.json").read_text())
+    arch = p["configurations"]["3d_fullres"]["architecture"]
+    if field == "network_class_name":
+        arch[field] = name
+    else:
+        arch["arch_kwargs"][field] = name
+    (model / "plans.json").write_text(json.dumps(p))
+    with pytest.raises(ModelError, match=why) as err:
+        segment(_tiny_image(), "nnunet", model_folder=model, device="cpu")
+    assert name in str(err.value) and str(model) in str(err.value)
