@@ -17,6 +17,12 @@ default to anonymous values; nothing identifying is invented.
 Compressed variants (for tests and exports): RLE Lossless (pydicom), JPEG-LS Lossless
 (pyjpegls), JPEG 2000 Lossless (pylibjpeg-openjpeg) through ``Dataset.compress``, and
 JPEG Baseline (8-bit, lossy, through Pillow) for 8-bit data.
+
+Every variant passes dciodvfy (dicom3tools) without errors
+(``tests/engine/io/test_dicom_conformance.py``): Body Part Examined is ``WHOLEBODY`` (an
+unpaired part, so General Series Laterality is absent unless given), no MR InversionTime /
+TriggerTime (their conditions, inversion recovery and gating, do not hold), Patient
+Orientation and Presentation LUT Shape where Secondary Capture needs them.
 """
 from __future__ import annotations
 
@@ -136,7 +142,8 @@ def _patient_module(ds: Dataset, patient: dict[str, Any] | None) -> None:
 
 def _base_dataset(sop_class: UID, modality: str, *, study_uid: str, series_uid: str,
                   frame_uid: str, series_number: int, description: str,
-                  patient: dict[str, Any] | None, instance: int) -> Dataset:
+                  patient: dict[str, Any] | None, instance: int, body_part: str = "WHOLEBODY",
+                  laterality: str | None = None) -> Dataset:
     date, time = _now()
     ds = Dataset()
     ds.SpecificCharacterSet = "ISO_IR 192"
@@ -150,6 +157,11 @@ def _base_dataset(sop_class: UID, modality: str, *, study_uid: str, series_uid: 
     ds.ReferringPhysicianName = ""
     ds.StudyDescription = ""
     ds.SeriesDescription = description
+    # General Series Laterality (type 2C) is required for a paired body part only: Intus images
+    # cover the whole body, declared as such, so Laterality is absent (write_series can override)
+    ds.BodyPartExamined = body_part
+    if laterality:
+        ds.Laterality = laterality  # R or L, for a paired body part
     ds.ManufacturerModelName = "Intus"
     _patient_module(ds, patient)
     ds.StudyInstanceUID = study_uid
@@ -226,6 +238,11 @@ def _encode_jpeg_baseline(ds: Dataset, path: Path) -> None:
         ds.SOPClassUID = SECONDARY_CAPTURE_STORAGE
         ds.file_meta.MediaStorageSOPClassUID = SECONDARY_CAPTURE_STORAGE
         ds.ConversionType = "WSD"
+        if "ImageOrientationPatient" in ds:  # SC General Image: type 2C Patient Orientation
+            iop = [float(v) for v in ds.ImageOrientationPatient]
+            ds.PatientOrientation = [_orientation_code(iop[:3]), _orientation_code(iop[3:])]
+        if "RescaleSlope" in ds and "RescaleType" not in ds:
+            ds.RescaleType = "US"  # type 1C in SC's Modality LUT (unspecified units)
     ds.BitsAllocated = ds.BitsStored = 8
     ds.HighBit = 7
     ds.PixelRepresentation = 0
@@ -233,6 +250,18 @@ def _encode_jpeg_baseline(ds: Dataset, path: Path) -> None:
     ds.PixelData = encapsulate(frames)
     ds["PixelData"].VR = "OB"
     ds.file_meta.TransferSyntaxUID = JPEGBaseline8Bit
+
+
+def _orientation_code(direction: NDArray) -> str:
+    """Patient Orientation code (e.g. ``"L"``, ``"FP"``) of an LPS direction vector.
+
+    Letters of the components larger than 1e-3 in magnitude, largest first: +x ``L`` / -x
+    ``R``, +y ``P`` / -y ``A``, +z ``H`` / -z ``F``.
+    """
+    v = np.asarray(direction, dtype=float)
+    letters = (("R", "L"), ("A", "P"), ("F", "H"))
+    order = np.argsort(-np.abs(v), kind="stable")
+    return "".join(letters[a][int(v[a] > 0)] for a in order if abs(v[a]) > 1e-3)
 
 
 def _save(ds: Dataset, path: Path) -> None:
@@ -252,8 +281,8 @@ def _modality_module(ds: Dataset, modality: str, slice_mm: float) -> None:
         ds.RepetitionTime = ""
         ds.EchoTime = ""
         ds.EchoTrainLength = ""
-        ds.InversionTime = ""
-        ds.TriggerTime = ""
+        # no InversionTime (type 2C: only when ScanningSequence has IR) and no TriggerTime
+        # (type 2C: only for cardiac-gated images); dciodvfy rejects them otherwise
         ds.ImagedNucleus = "1H"
     elif modality == "CT":
         ds.KVP = ""
@@ -270,14 +299,19 @@ def write_series(image: Image, folder: str | Path, *, description: str = "", mod
                  series_number: int = 1, patient: dict[str, Any] | None = None,
                  transfer_syntax: str = ExplicitVRLittleEndian, study_uid: str | None = None,
                  series_uid: str | None = None, frame_of_reference_uid: str | None = None,
-                 prefix: str | None = None, patient_position: str = "HFS") -> list[Path]:
+                 prefix: str | None = None, patient_position: str = "HFS",
+                 body_part: str = "WHOLEBODY", laterality: str | None = None) -> list[Path]:
     """Write ``image`` as an MR or CT Image Storage series, one file per slice ``k``.
 
     Files are named ``{prefix}{k+1:04d}.dcm`` in ``folder`` (default prefix
     ``S{series_number:03d}_``). Returns the paths in slice order. ``patient`` is the dict
     described in :func:`_patient_module`; ``transfer_syntax`` one of :data:`WRITABLE_SYNTAXES`;
-    ``patient_position`` the DICOM Patient Position (``HFS`` head first supine, ``HFP`` prone...).
+    ``patient_position`` the DICOM Patient Position (``HFS`` head first supine, ``HFP`` prone...);
+    ``body_part`` the Body Part Examined (a DICOM defined term, e.g. ``WHOLEBODY``, ``THIGH``);
+    ``laterality`` ``R`` or ``L`` for a paired body part (General Series Laterality), else None.
     """
+    if laterality not in (None, "R", "L"):
+        raise InputError(f"laterality is R, L or None, not {laterality!r}")
     modality = modality.upper()
     if modality not in _SOP_OF_MODALITY:
         raise InputError(f"write_series writes MR or CT series, not {modality!r}")
@@ -299,7 +333,8 @@ def write_series(image: Image, folder: str | Path, *, description: str = "", mod
         ds = _base_dataset(_SOP_OF_MODALITY[modality], modality, study_uid=study_uid,
                            series_uid=series_uid, frame_uid=frame_uid,
                            series_number=series_number, description=description,
-                           patient=patient, instance=k + 1)
+                           patient=patient, instance=k + 1, body_part=body_part,
+                           laterality=laterality)
         _modality_module(ds, modality, float(g.spacing[2]))
         ds.PatientPosition = patient_position  # e.g. HFS (supine), HFP (prone)
         ipp = g.origin + k_dir * g.spacing[2] * k
@@ -346,13 +381,21 @@ def write_multiframe(image: Image, path: str | Path, *, enhanced: bool = True,
     iop = [_ds(v) for v in (*g.direction[:, 0], *g.direction[:, 1])]
     ps = [_ds(g.spacing[1]), _ds(g.spacing[0])]
     if enhanced:
-        ds.ImageType = ["DERIVED", "SECONDARY", "OTHER", "NONE"]
+        # Enhanced MR: value 2 of Image Type is PRIMARY (enumerated), value 3 an image flavour
+        ds.ImageType = ["DERIVED", "PRIMARY", "VOLUME", "NONE"]
         ds.PatientPosition = "HFS"
+        ds.DeviceSerialNumber = "0"  # Enhanced General Equipment (type 1)
+        from ..segmentation.provenance import software_version
+
+        ds.SoftwareVersions = software_version()
         ds.AcquisitionDateTime = ds.ContentDate + ds.ContentTime
         ds.ContentQualification = "RESEARCH"
         ds.ResonantNucleus = "1H"
-        ds.MagneticFieldStrength = ""
+        ds.ApplicableSafetyStandardAgency = "IEC"  # type 1C; a defined term (no SAR recorded)
         ds.ImageComments = ""
+        ds.AcquisitionContextSequence = DicomSequence([])
+        ds.LossyImageCompression = "00"
+        ds.PresentationLUTShape = "IDENTITY"
         ds.PixelPresentation = "MONOCHROME"
         ds.VolumetricProperties = "VOLUME"
         ds.VolumeBasedCalculationTechnique = "NONE"
@@ -378,6 +421,19 @@ def write_multiframe(image: Image, path: str | Path, *, enhanced: bool = True,
         transform.RescaleIntercept = _ds(intercept)
         transform.RescaleSlope = _ds(slope)
         transform.RescaleType = "US"
+        frame_type = Dataset()  # MR Image Frame Type macro
+        frame_type.FrameType = list(ds.ImageType)
+        for kw in ("PixelPresentation", "VolumetricProperties", "VolumeBasedCalculationTechnique",
+                   "ComplexImageComponent", "AcquisitionContrast"):
+            setattr(frame_type, kw, getattr(ds, kw))
+        anatomy = Dataset()  # Frame Anatomy macro: the whole body, laterality unpaired
+        region = Dataset()
+        region.CodeValue, region.CodingSchemeDesignator = "38266002", "SCT"
+        region.CodeMeaning = "Entire body"
+        anatomy.AnatomicRegionSequence = DicomSequence([region])
+        anatomy.FrameLaterality = "U"
+        shared.MRImageFrameTypeSequence = DicomSequence([frame_type])
+        shared.FrameAnatomySequence = DicomSequence([anatomy])
         shared.PlaneOrientationSequence = DicomSequence([orient])
         shared.PixelMeasuresSequence = DicomSequence([measures])
         shared.PixelValueTransformationSequence = DicomSequence([transform])
@@ -398,6 +454,10 @@ def write_multiframe(image: Image, path: str | Path, *, enhanced: bool = True,
         _pixel_module(ds, stored[order], slope, intercept, rescale=False)
     else:
         ds.ConversionType = "WSD"
+        ds.PatientOrientation = [_orientation_code(g.direction[:, 0]),
+                                 _orientation_code(g.direction[:, 1])]
+        ds.BurnedInAnnotation = "NO"
+        ds.PresentationLUTShape = "IDENTITY"  # type 1C for MONOCHROME2 multi-frame SC
         ds.ImagePositionPatient = [_ds(v) for v in g.origin]  # of the first frame
         ds.ImageOrientationPatient = iop
         ds.PixelSpacing = ps
@@ -464,6 +524,7 @@ def write_dxa(dxa: DxaScan, folder: str | Path, *, two_frame: bool = False,
         ds.NumberOfFrames = 2
         ds.FrameLabelVector = ["soft tissue", "bone"]
         ds.FrameIncrementPointer = 0x00182002  # FrameLabelVector
+        ds.PresentationLUTShape = "IDENTITY"  # type 1C for MONOCHROME2 multi-frame SC
         ds.ImageComments = "frame 1: soft tissue; frame 2: bone"
         _pixel_module(ds, stored, slope, intercept)
         ds.RescaleType = "US"
