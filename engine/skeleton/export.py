@@ -6,8 +6,9 @@
 * :func:`write_osim` -- the subject's skeleton as an OpenSim model (3.x file layout, the one
   of the Rajagopal 2015 model, read by OpenSim, nimblephysics and
   :func:`engine.skeleton.osim.load_osim`), with its bone meshes (body frames, m) in
-  ``Geometry/`` beside it as ``.vtp`` (OpenSim) and ``.vtp.ply`` (the file nimblephysics
-  loads for a ``.vtp``) and its bony landmarks as markers. Every joint is a
+  ``Geometry/`` beside it as ASCII ``.vtp`` (OpenSim's reader takes only ascii DataArrays)
+  and ``.vtp.ply`` (the file nimblephysics loads for a ``.vtp``) and its bony landmarks as
+  markers. Every joint is a
   ``CustomJoint``; BSM's own joints become CustomJoints too:
 
   - spine (constant curvature): the three rotations exactly (X bending, Z extension,
@@ -20,7 +21,12 @@
     the rotations are exact and turn the scapula about the ellipsoid's centre (the body sits
     the rest contact distance out along the surface normal: exact for a sphere); what the
     ellipsoid adds is a small remainder, each axis a SimmSpline of the coordinate that moves
-    it most (the others at zero).
+    it most, the other angle held at a chosen pose's value (the exported pose, else
+    ``q_rest``): exact at that elevation for any abduction and upward rotation, off by about
+    45 mm per rad of elevation away from it (the test rig: 4.5 mm at the hand for 0.1 rad). Which point is the "joint": OpenSim's scapulothoracic joint
+    frame (its child frame) is the centre of that sphere, while Intus's joint centre (FK's
+    ``joint_centres``, ``joints.json``) is the scapula's contact point on the ellipsoid, the
+    contact distance (about 0.15-0.2 m) further out along that frame's z axis.
 
   Spline multipliers (the bone scales of the knee's translation functions) are folded into
   the spline values, so no ``MultiplierFunction`` is needed.
@@ -221,9 +227,12 @@ def _spline(fn, lo: float, hi: float, n: int = 25) -> SimmSpline:  # type: ignor
     return SimmSpline(tuple(x.tolist()), tuple(float(fn(v)) for v in x))
 
 
-def _joint_axes(tree: Any, i: int) -> tuple[list[tuple], NDArray[np.float64], NDArray[np.float64]]:
+def _joint_axes(tree: Any, i: int, hold: NDArray | None = None
+                ) -> tuple[list[tuple], NDArray[np.float64], NDArray[np.float64]]:
     """CustomJoint axes ``[(rotation, axis, coordinate index or -1, function)] * 6``, an
-    extra rotation of the parent offset frame and the child offset frame (4x4) to write."""
+    extra rotation of the parent offset frame and the child offset frame (4x4) to write.
+    ``hold`` (independent coordinates, rad): where an ellipsoid joint's splines hold the
+    angle they do not follow (default 0), i.e. where they are exact."""
     joint = tree.joints[i]
     full = tree.full_coordinate_names
     x_cm = tree.child_offsets[i].copy()
@@ -255,8 +264,10 @@ def _joint_axes(tree: Any, i: int) -> tuple[list[tuple], NDArray[np.float64], ND
         idx = joint.indices
         r = float(np.linalg.norm(at({})[:3, 3]))
 
+        held = {k: float(hold[k]) if hold is not None and k < len(hold) else 0.0 for k in idx[:2]}
+
         def rest(values: dict[int, float]) -> NDArray:
-            xm = at(values)
+            xm = at({**held, **values})
             return e.T @ xm[:3, 3] - r * (e.T @ xm[:3, :3])[:, 2]
 
         axes = [(True, np.eye(3)[k], idx[k], LinearFunction(float(joint.signs[k]), 0.0)) for k in range(3)]
@@ -294,33 +305,48 @@ def _body_meshes(skeleton: SubjectSkeleton) -> dict[str, list[tuple[str, NDArray
 
 
 def write_vtp(vertices: NDArray, faces: NDArray, path: str | Path) -> Path:
-    """A triangle mesh as VTK XML PolyData (``.vtp``, what OpenSim reads), atomically."""
-    from vtkmodules.util.numpy_support import numpy_to_vtk, numpy_to_vtkIdTypeArray
-    from vtkmodules.vtkCommonCore import vtkPoints
-    from vtkmodules.vtkCommonDataModel import vtkCellArray, vtkPolyData
-    from vtkmodules.vtkIOXML import vtkXMLPolyDataWriter
+    """A triangle mesh as ASCII VTK XML PolyData (``.vtp``), atomically.
 
-    pts = vtkPoints()
-    pts.SetData(numpy_to_vtk(np.ascontiguousarray(vertices, dtype=np.float64), deep=True))
-    cells = vtkCellArray()
-    f = np.ascontiguousarray(faces, dtype=np.int64)
-    offsets = numpy_to_vtkIdTypeArray(np.arange(0, 3 * len(f) + 1, 3, dtype=np.int64), deep=True)
-    conn = numpy_to_vtkIdTypeArray(f.reshape(-1), deep=True)
-    cells.SetData(offsets, conn)
-    pd = vtkPolyData()
-    pd.SetPoints(pts)
-    pd.SetPolys(cells)
+    OpenSim reads ``.vtp`` through Simbody's ``PolygonalMesh::loadVtpFile``, which accepts
+    only ``format="ascii"`` DataArrays holding plain values (no ``InformationKey`` children,
+    as VTK's own writer adds): so the file is written here, minimal, and VTK reads it too.
+    Vertices are written as given (body frame, m) to 10 significant digits (< 1e-10 m).
+    """
+    v = np.asarray(vertices, dtype=np.float64).reshape(-1, 3)
+    f = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
+    if len(v) == 0 or len(f) == 0:
+        raise InputError("a VTP mesh needs vertices and faces", Path(path))
+    if f.min() < 0 or f.max() >= len(v):
+        raise InputError("VTP mesh faces index vertices that do not exist", Path(path))
 
-    def write(tmp: Path) -> None:
-        w = vtkXMLPolyDataWriter()
-        w.SetFileName(str(tmp))
-        w.SetInputData(pd)
-        w.SetDataModeToBinary()
-        if not w.Write():
-            raise ModelError(f"VTK could not write {tmp}")
+    def rows(a: NDArray, fmt: str) -> str:  # one C-level format call for the whole array
+        line = " ".join([fmt] * a.shape[1]) + "\n"
+        return ((line * len(a)) % tuple(a.ravel().tolist())).rstrip("\n")
 
+    text = (
+        '<?xml version="1.0"?>\n'
+        '<VTKFile type="PolyData" version="0.1" byte_order="LittleEndian">\n'
+        "  <PolyData>\n"
+        f'    <Piece NumberOfPoints="{len(v)}" NumberOfVerts="0" NumberOfLines="0" '
+        f'NumberOfStrips="0" NumberOfPolys="{len(f)}">\n'
+        "      <Points>\n"
+        '        <DataArray type="Float64" NumberOfComponents="3" format="ascii">\n'
+        f"{rows(v, '%.10g')}\n"
+        "        </DataArray>\n"
+        "      </Points>\n"
+        "      <Polys>\n"
+        '        <DataArray type="Int64" Name="connectivity" format="ascii">\n'
+        f"{rows(f, '%d')}\n"
+        "        </DataArray>\n"
+        '        <DataArray type="Int64" Name="offsets" format="ascii">\n'
+        f"{rows(np.arange(3, 3 * len(f) + 1, 3).reshape(-1, 1), '%d')}\n"
+        "        </DataArray>\n"
+        "      </Polys>\n"
+        "    </Piece>\n"
+        "  </PolyData>\n"
+        "</VTKFile>\n")
     p = Path(path)
-    write_with(p, write)
+    write_text_atomic(p, text)
     return p
 
 
@@ -341,9 +367,11 @@ def write_float_ply(vertices: NDArray, faces: NDArray, path: str | Path) -> Path
 
 
 def write_osim(skeleton: SubjectSkeleton, path: str | Path, name: str = "intus_subject",
-               markers: bool = True) -> Path:
+               markers: bool = True, exact_at: Any = None) -> Path:
     """Write the subject-scaled skeleton as an OpenSim model (see the module docstring).
-    Bone meshes go to ``Geometry/`` beside ``path``. Returns ``path``."""
+    Bone meshes go to ``Geometry/`` beside ``path``. ``exact_at``: tree coordinates (49,)
+    whose scapular elevation the scapulothoracic splines hold (default ``q_rest``; the
+    model is exact there). Returns ``path``."""
     p = Path(path)
     if p.suffix.lower() != ".osim":
         raise InputError("an OpenSim model file must end in .osim", p)
@@ -359,7 +387,7 @@ def write_osim(skeleton: SubjectSkeleton, path: str | Path, name: str = "intus_s
     owner: dict[int, int] = {}  # coordinate index -> joint index using it first
     joint_axes = {}
     for i in range(len(tree.body_names)):
-        axes, extra, cm = _joint_axes(tree, i)
+        axes, extra, cm = _joint_axes(tree, i, np.asarray(skeleton.q_rest if exact_at is None else exact_at, float))
         joint_axes[i] = (axes, extra, cm)
         for a in axes:
             if a[2] >= 0:
@@ -475,11 +503,12 @@ def export_skeleton(skeleton: SubjectSkeleton, folder: str | Path, q: Any = None
                     formats: Iterable[str] = MESH_FORMATS, name: str = "intus_subject") -> dict[str, Any]:
     """Everything at once into ``folder``: ``<name>.osim`` (+ ``Geometry/``), ``<name>.mot``
     with the pose(s) ``q`` ((T, 49) or (49,); default the rest pose) and the posed bone meshes
-    of the first pose in ``meshes/`` in each of ``formats``. Returns the paths."""
+    of the first pose in ``meshes/`` in each of ``formats``; the ``.osim`` is exact at the
+    first pose (``write_osim``'s ``exact_at``). Returns the paths."""
     out = Path(folder)
     out.mkdir(parents=True, exist_ok=True)
     qs = np.atleast_2d(skeleton.q_rest if q is None else np.asarray(q, float))
-    osim = write_osim(skeleton, out / f"{name}.osim", name=name)
+    osim = write_osim(skeleton, out / f"{name}.osim", name=name, exact_at=qs[0])
     mot = write_mot(out / f"{name}.mot", qs, name=name)
     meshes = write_bone_meshes(skeleton.bone_meshes(qs[0]), out / "meshes", formats)
     return {"osim": osim, "mot": mot, "meshes": meshes}
