@@ -34,8 +34,9 @@ from numpy.typing import NDArray
 from ..dxa import DxaScan, coronal_geometry
 from ..errors import InputError, UnsupportedFormatError
 from ..geometry import Geometry
-from ..image import Image
+from ..image import SPACING_ASSUMED, Image
 from ..jobs import CancelToken, Progress, no_progress
+from .limits import check_image_bytes, nonregular_reason, open_bounded, skipped_entries_warning
 
 __all__ = [
     "DicomFile", "FrameInfo", "SeriesInfo", "SeriesPlan", "SliceRef", "DxaScan",
@@ -93,6 +94,7 @@ class DicomFile:
     pixel_offset: int | None = None
     pixel_length: int | None = None
     instance_number: int | None = None
+    acquisition_number: int | None = None
     ipp: tuple[float, float, float] | None = None
     iop: tuple[float, ...] | None = None
     pixel_spacing: tuple[float, float] | None = None
@@ -214,10 +216,10 @@ def _float(value: Any) -> float | None:
 def _int(value: Any) -> int | None:
     try:
         return None if value is None or value == "" else int(value)
-    except (TypeError, ValueError):
+    except (TypeError, ValueError, OverflowError):
         try:
             return int(float(value))
-        except (TypeError, ValueError):
+        except (TypeError, ValueError, OverflowError):  # "inf", "nan"
             return None
 
 
@@ -290,8 +292,11 @@ def _parse_pixel_header(fp, transfer_syntax: str) -> tuple[str | None, int | Non
     return _PIXEL_TAGS[tag], offset, None if length == 0xFFFFFFFF else length
 
 
-def _frame_infos(ds: Any) -> list[FrameInfo] | None:
-    """Per-frame values from Shared / Per-frame Functional Groups (Enhanced MR/CT...)."""
+def _frame_infos(ds: Any, max_frames: int) -> list[FrameInfo] | None:
+    """Per-frame values from Shared / Per-frame Functional Groups (Enhanced MR/CT...).
+
+    Raises ``ValueError`` when NumberOfFrames exceeds ``max_frames`` (what the file's size
+    can hold), before any per-frame work."""
     per_frame = _get(ds, "PerFrameFunctionalGroupsSequence")
     shared = _first_item(ds, "SharedFunctionalGroupsSequence")
     if not per_frame and shared is None:
@@ -322,6 +327,8 @@ def _frame_infos(ds: Any) -> list[FrameInfo] | None:
 
     base = values(shared)
     n = _int(_get(ds, "NumberOfFrames")) or 1
+    if n > max_frames:
+        raise ValueError(f"NumberOfFrames {n} is more than a file of this size can hold")
     out = []
     for f in range(n):
         item = per_frame[f] if per_frame and f < len(per_frame) else None
@@ -363,6 +370,7 @@ _WANTED: dict[int, tuple[str, bool]] = {
     0x00180088: ("SpacingBetweenSlices", False), 0x00181030: ("ProtocolName", False),
     0x00181164: ("ImagerPixelSpacing", False), 0x00182002: ("FrameLabelVector", False),
     0x0020000E: ("SeriesInstanceUID", False), 0x00200011: ("SeriesNumber", False),
+    0x00200012: ("AcquisitionNumber", False),
     0x00200013: ("InstanceNumber", False), 0x00200032: ("ImagePositionPatient", False),
     0x00200037: ("ImageOrientationPatient", False), 0x00204000: ("ImageComments", False),
     0x00280002: ("SamplesPerPixel", True), 0x00280004: ("PhotometricInterpretation", False),
@@ -563,7 +571,7 @@ def _pydicom_header(path: Path, has_preamble: bool, file_size: int) -> DicomFile
     from pydicom.errors import InvalidDicomError
 
     try:
-        with open(path, "rb") as fp:
+        with open_bounded(path) as fp:  # corrupt lengths must not allocate gigabytes
             ds = pydicom.dcmread(fp, stop_before_pixels=True, force=not has_preamble)
             meta = getattr(ds, "file_meta", None)
             ts = str(meta.get("TransferSyntaxUID", "")) if meta is not None else ""
@@ -586,7 +594,10 @@ def _pydicom_header(path: Path, has_preamble: bool, file_size: int) -> DicomFile
         if not has_preamble:
             return None
         raise InputError(f"cannot parse the DICOM header ({type(exc).__name__}: {exc})", path) from exc
-    media_sop = _text(meta.get("MediaStorageSOPClassUID", "")) if meta is not None else ""
+    try:
+        media_sop = _text(meta.get("MediaStorageSOPClassUID", "")) if meta is not None else ""
+    except Exception:  # noqa: BLE001 - a file meta element pydicom cannot convert (unknown VR...)
+        media_sop = ""
 
     def get(keyword: str) -> Any:
         return media_sop if keyword == "MediaStorageSOPClassUID" else _get(ds, keyword)
@@ -595,7 +606,7 @@ def _pydicom_header(path: Path, has_preamble: bool, file_size: int) -> DicomFile
     has_fg = get("PerFrameFunctionalGroupsSequence") is not None or get("SharedFunctionalGroupsSequence") is not None
     if has_fg or (_int(get("NumberOfFrames")) or 1) > 1:
         try:
-            frames = _frame_infos(ds)
+            frames = _frame_infos(ds, _max_frames(file_size))
         except Exception as exc:  # malformed functional groups
             problem = f"unreadable per-frame functional groups ({exc})"
     f = _build_file(path, get, ts, pixel_tag, offset, length, end_of_header, file_size,
@@ -649,6 +660,7 @@ def _build_file(path: Path, get: Any, ts: str, pixel_tag: str | None, offset: in
         pixel_representation=_int(get("PixelRepresentation")) or 0,
         pixel_tag=pixel_tag, pixel_offset=offset, pixel_length=length,
         instance_number=_int(get("InstanceNumber")),
+        acquisition_number=_int(get("AcquisitionNumber")),
         ipp=_floats(get("ImagePositionPatient"), 3),  # type: ignore[arg-type]
         iop=_floats(get("ImageOrientationPatient"), 6),
         pixel_spacing=_floats(get("PixelSpacing"), 2),  # type: ignore[arg-type]
@@ -677,7 +689,8 @@ def _build_file(path: Path, get: Any, ts: str, pixel_tag: str | None, offset: in
         f.frame_labels = tuple(fr.label for fr in frames)
     if n_frames == 0:
         f.problem = f"invalid NumberOfFrames {n_frames_raw!r}"
-    if ts in _NATIVE_LE and offset is not None and f.pixel_tag == "PixelData":
+    f.problem = f.problem or _declared_size_problem(f, file_size)
+    if f.problem is None and ts in _NATIVE_LE and offset is not None and f.pixel_tag == "PixelData":
         need = f.frame_bytes * f.n_frames if f.bits_allocated >= 8 else (f.rows * f.cols * f.n_frames + 7) // 8
         if length is not None and length < need:
             f.problem = (f"pixel data holds {length} bytes but {f.n_frames} frame(s) of "
@@ -687,14 +700,58 @@ def _build_file(path: Path, get: Any, ts: str, pixel_tag: str | None, offset: in
     return f
 
 
-# -- scan -------------------------------------------------------------------------------------
-def _iter_files(path: Path) -> list[Path]:
-    out = []
+#: BitsAllocated values Intus decodes
+_BITS_ALLOCATED = (1, 8, 16, 32, 64)
+
+
+def _max_frames(file_size: int) -> int:
+    """Most frames a file of ``file_size`` bytes can hold (1-bit 1x1 frames, 8 per byte)."""
+    return 8 * max(file_size, 0) + 8
+
+
+def _declared_size_problem(f: DicomFile, file_size: int) -> str | None:
+    """Why the image the header declares cannot be real or cannot be read, checked before
+    anything is allocated: unsupported bit depth or samples, more frames than the file's
+    bytes can hold, or a decoded size beyond :func:`~engine.io.limits.max_image_bytes`."""
+    if f.pixel_tag == "PixelData" and f.bits_allocated not in _BITS_ALLOCATED:
+        return f"unsupported BitsAllocated {f.bits_allocated} (Intus reads 1, 8, 16, 32 or 64)"
+    if not 1 <= f.samples <= 4:
+        return f"invalid SamplesPerPixel {f.samples}"
+    if f.rows < 0 or f.cols < 0:
+        return f"invalid image size {f.cols}x{f.rows}"
+    available = f.pixel_length if f.pixel_length is not None else max(
+        file_size - (f.pixel_offset or 0), 0)
+    if f.transfer_syntax not in _NATIVE_LE and f.n_frames > 1 and f.n_frames * 8 > available:
+        # encapsulated: every frame needs at least one 8-byte fragment item
+        return (f"NumberOfFrames {f.n_frames} cannot fit in {available} bytes of pixel data "
+                "(corrupt header)")
+    if f.transfer_syntax in _NATIVE_LE and f.n_frames > _max_frames(available):
+        return (f"NumberOfFrames {f.n_frames} cannot fit in {available} bytes of pixel data "
+                "(corrupt header)")
+    nbytes = f.rows * f.cols * f.samples * max(f.bits_allocated, 8) // 8 * f.n_frames
+    try:
+        check_image_bytes(nbytes, f"{f.n_frames} frame(s) of {f.cols}x{f.rows} pixels "
+                                  f"({f.bits_allocated} bits, {f.samples} sample(s))")
+    except InputError as e:
+        return str(e)
+    return None
+
+
+def _iter_files(path: Path) -> tuple[list[Path], list[tuple[Path, str]]]:
+    """Regular files under ``path`` (recursive, sorted) and the entries left unopened
+    (dangling links, FIFOs, devices, unreadable files) with the reason for each."""
+    out: list[Path] = []
+    skipped: list[tuple[Path, str]] = []
     for root, dirs, files in os.walk(path, followlinks=False):
         dirs.sort()
         for name in sorted(files):
-            out.append(Path(root) / name)
-    return out
+            p = Path(root) / name
+            why = nonregular_reason(p)
+            if why is None:
+                out.append(p)
+            elif why != "folder":  # a link to a folder: not followed, like os.walk
+                skipped.append((p, why))
+    return out, skipped
 
 
 _DXA_WORDS = ("dxa", "dexa", "bmd", "densitom", "bone", "tissue", "idxa", "lunar", "hologic",
@@ -723,8 +780,18 @@ def scan(path: str | Path, progress: Progress | None = None,
     root = Path(path)
     if not root.exists():
         raise InputError("no such file or folder", root)
-    paths = _iter_files(root) if root.is_dir() else [root]
+    unopened: list[tuple[Path, str]] = []
+    if root.is_dir():
+        paths, unopened = _iter_files(root)
+    else:
+        why = nonregular_reason(root)
+        if why is not None:
+            raise InputError(f"cannot open as a DICOM file: {why}", root)
+        paths = [root]
     if root.is_dir() and not paths:
+        if unopened:
+            raise InputError("no readable files in this folder: "
+                             + skipped_entries_warning(unopened, root), root)
         raise InputError("the folder is empty: no DICOM files found", root)
     headers: list[DicomFile] = []
     not_dicom, no_image = 0, 0
@@ -733,7 +800,13 @@ def scan(path: str | Path, progress: Progress | None = None,
         if n % 16 == 0:
             cancel.raise_if_cancelled()
             progress(n / len(paths), f"reading DICOM headers ({n}/{len(paths)})")
-        h = _read_header(p)
+        try:
+            h = _read_header(p)
+        except InputError as exc:
+            if p == root or not isinstance(exc.__cause__, OSError):
+                raise
+            unopened.append((p, exc.__cause__.strerror or type(exc.__cause__).__name__))
+            continue
         if h is None:
             not_dicom += 1
         elif isinstance(h, str):
@@ -747,19 +820,34 @@ def scan(path: str | Path, progress: Progress | None = None,
         raise InputError("not a DICOM file", root)
     if not headers:
         found = f"{not_dicom} non-DICOM file(s)" + (f", {no_image} DICOM file(s) without an image ({what_else})" if no_image else "")
+        if unopened:
+            found += "; " + skipped_entries_warning(unopened, root)
         raise InputError(f"no DICOM images in this folder ({found})", root)
     groups: dict[str, list[DicomFile]] = {}
     for h in headers:
         groups.setdefault(h.series_uid or f"no-series-uid:{h.path}", []).append(h)
     skipped = not_dicom + no_image
     out = []
+    stacks: list[tuple[str, list[DicomFile], str, str | None]] = []
     for uid, files in groups.items():
         files.sort(key=lambda f: (f.instance_number if f.instance_number is not None else 1 << 30, str(f.path)))
+        split = _interleaved_stacks(files)
+        if split is None:
+            stacks.append((uid, files, files[0].series_description, None))
+            continue
+        parts, why = split
+        for k, part in enumerate(parts, 1):
+            desc = (f"{part[0].series_description} " if part[0].series_description else "") + \
+                f"(interleaved stack {k} of {len(parts)})"
+            stacks.append((f"{uid}.stack{k}", part, desc, why))
+    for uid, files, description, why in stacks:
         first = files[0]
-        s = SeriesInfo(uid=uid, description=first.series_description, modality=first.modality,
+        s = SeriesInfo(uid=uid, description=description, modality=first.modality,
                        number=first.series_number, n_files=len(files),
                        n_frames=sum(f.n_frames for f in files), rows=first.rows,
                        cols=first.cols, files=files, source=root, skipped=skipped)
+        if why:
+            s.warnings.append(why)
         s.is_dxa = s.n_frames <= 2 and all(_is_dxa_file(f) for f in files)
         if skipped:
             parts = []
@@ -768,10 +856,72 @@ def scan(path: str | Path, progress: Progress | None = None,
             if no_image:
                 parts.append(f"{no_image} DICOM file(s) without an image")
             s.warnings.append(f"skipped {' and '.join(parts)} in {root}")
+        if unopened:
+            s.warnings.append(skipped_entries_warning(unopened, root))
         out.append(s)
     out.sort(key=lambda s: (s.number if s.number is not None else 1 << 30, s.uid))
     progress(1.0, f"found {len(out)} series")
     return out
+
+
+def _interleaved_stacks(files: list[DicomFile]) -> tuple[list[list[DicomFile]], str] | None:
+    """Split one SeriesInstanceUID holding two interleaved acquisitions (two regular stacks
+    of single-frame slices with the same spacing, offset by a fraction of it, e.g. half a
+    slice): ``(two file lists in slice order, why)``, or ``None`` for an ordinary series.
+
+    Evidence that the positions are two stacks, beyond both halves being regular grids:
+    the merged positions are not one regular grid (steps alternate); or the halves carry
+    different AcquisitionNumbers; or InstanceNumbers run separately in each half (each half
+    strictly monotonic along the normal, the merged order not).
+    """
+    if len(files) < 6 or any(f.n_frames != 1 or f.ipp is None or f.iop is None for f in files):
+        return None
+    iop = np.array(files[0].iop)
+    if any(np.max(np.abs(np.array(f.iop) - iop)) > ORIENTATION_TOL for f in files):
+        return None
+    normal = np.cross(iop[:3], iop[3:])
+    if np.linalg.norm(normal) < 1e-6:
+        return None
+    normal /= np.linalg.norm(normal)
+    d = np.array([np.array(f.ipp) @ normal for f in files])
+    order = np.argsort(d, kind="stable")
+    halves = [order[0::2], order[1::2]]
+
+    def regular_step(idx: NDArray) -> float | None:
+        steps = np.diff(d[idx])
+        step = float(np.median(steps))
+        if step <= 1e-3 or np.any(np.abs(steps - step) > 2 * SPACING_TOL * step):
+            return None
+        return step
+
+    sa, sb = regular_step(halves[0]), regular_step(halves[1])
+    if sa is None or sb is None or abs(sa - sb) > 2 * SPACING_TOL * sa:
+        return None
+    offset = float(d[halves[1][0]] - d[halves[0][0]])
+    if not 0.05 * sa < offset < 0.95 * sa:
+        return None
+    merged_regular = regular_step(order) is not None
+    acq = [{files[i].acquisition_number for i in h} for h in halves]
+    by_acq = all(len(a) == 1 and None not in a for a in acq) and acq[0] != acq[1]
+
+    def strictly_monotonic(idx: NDArray) -> bool:
+        inst = [files[i].instance_number for i in idx]
+        if any(v is None for v in inst):
+            return False
+        diffs = np.diff(np.array(inst, dtype=float))
+        return bool(np.all(diffs > 0) or np.all(diffs < 0))
+
+    by_instance = (strictly_monotonic(halves[0]) and strictly_monotonic(halves[1])
+                   and not strictly_monotonic(order))
+    if merged_regular and not by_acq and not by_instance:
+        return None
+    evidence = ("the merged positions are not one regular grid" if not merged_regular else
+                "their AcquisitionNumbers differ" if by_acq else
+                "their InstanceNumbers are numbered separately")
+    why = (f"series {files[0].series_uid or '?'} holds two interleaved stacks of slices "
+           f"({len(halves[0])} and {len(halves[1])} slices, each {_fmt_mm(sa)} mm apart, "
+           f"offset by {_fmt_mm(offset)} mm; {evidence}): listed as two series")
+    return [[files[i] for i in h] for h in halves], why
 
 
 # -- planning: slice order and geometry --------------------------------------------------------
@@ -795,6 +945,8 @@ class SeriesPlan:
     rows: int
     cols: int
     warnings: list[str] = field(default_factory=list)
+    #: no slice had a PixelSpacing (or ImagerPixelSpacing): the 1 mm pixels are a guess
+    spacing_assumed: bool = False
 
     @property
     def order(self) -> list[tuple[int, int]]:
@@ -806,7 +958,7 @@ def _fmt_mm(x: float) -> str:
     return f"{x:.2f}".rstrip("0").rstrip(".") if abs(x) < 1e4 else f"{x:.3g}"
 
 
-def plan_series(info: SeriesInfo) -> SeriesPlan:
+def plan_series(info: SeriesInfo, cancel: CancelToken | None = None) -> SeriesPlan:
     """Order the frames of ``info`` along the slice normal and derive its geometry.
 
     Raises :class:`InputError` (naming the series and folder) for mixed image sizes,
@@ -832,6 +984,10 @@ def plan_series(info: SeriesInfo) -> SeriesPlan:
         raise InputError(f"{label} mixes image sizes ({a[1]}x{a[0]} and {b[1]}x{b[0]} pixels)",
                          info.source)
     rows, cols = sizes[0]
+    total = sum(f.n_frames for f in files)
+    check_image_bytes(total * rows * cols * max(max(f.bits_allocated, 8) // 8 for f in files),
+                      f"{total} frames of {cols}x{rows} pixels in {label}", info.source)
+    cancel = cancel or CancelToken()
 
     # per-frame values
     refs: list[SliceRef] = []
@@ -840,8 +996,12 @@ def plan_series(info: SeriesInfo) -> SeriesPlan:
     thick: list[float | None] = []
     multi_no_pos = []
     for fi, f in enumerate(files):
+        if fi % 256 == 0:
+            cancel.raise_if_cancelled()
         if f.frames is not None:
             for fr, v in enumerate(f.frames[: f.n_frames]):
+                if fr % 4096 == 4095:
+                    cancel.raise_if_cancelled()
                 slope = f.slope if v.slope is None else (v.slope or 1.0)
                 icpt = f.intercept if v.intercept is None else v.intercept
                 ipp = v.ipp if v.ipp is not None else (f.ipp if f.n_frames == 1 else None)
@@ -854,6 +1014,8 @@ def plan_series(info: SeriesInfo) -> SeriesPlan:
         else:
             grid = f.grid_offsets if f.grid_offsets and len(f.grid_offsets) == f.n_frames else None
             for fr in range(f.n_frames):
+                if fr % 4096 == 4095:
+                    cancel.raise_if_cancelled()
                 ipp = None
                 if f.ipp is not None and (f.n_frames == 1 or grid is not None):
                     ipp = np.array(f.ipp)
@@ -905,6 +1067,7 @@ def plan_series(info: SeriesInfo) -> SeriesPlan:
     else:
         ps = np.array([1.0, 1.0])
         warnings.append("no PixelSpacing: assuming 1 mm pixels")
+    assumed = not sp_have
     row_mm, col_mm = float(ps[0]), float(ps[1])
 
     # slice order
@@ -915,9 +1078,11 @@ def plan_series(info: SeriesInfo) -> SeriesPlan:
         step = _slice_step_from_tags(files[0])
         geometry = Geometry(origin=origin, spacing=(col_mm, row_mm, step or 1.0),
                             direction=np.column_stack([r, c, normal]))
-        return SeriesPlan(refs, geometry, rows, cols, warnings)
+        return SeriesPlan(refs, geometry, rows, cols, warnings, spacing_assumed=assumed)
     if all(p is not None for p in positions):
-        return _plan_positions(info, refs, r, c, normal, row_mm, col_mm, rows, cols, warnings)
+        plan = _plan_positions(info, refs, r, c, normal, row_mm, col_mm, rows, cols, warnings)
+        plan.spacing_assumed = assumed
+        return plan
     if any(p is not None for p in positions) and not multi_no_pos:
         raise InputError(f"{label}: some slices have an ImagePositionPatient and others not",
                          info.source)
@@ -935,7 +1100,7 @@ def plan_series(info: SeriesInfo) -> SeriesPlan:
     origin = np.array(f0.ipp) if f0.ipp is not None else np.zeros(3)
     geometry = Geometry(origin=origin, spacing=(col_mm, row_mm, step),
                         direction=np.column_stack([r, c, normal]))
-    return SeriesPlan(refs, geometry, rows, cols, warnings)
+    return SeriesPlan(refs, geometry, rows, cols, warnings, spacing_assumed=assumed)
 
 
 def _slice_step_from_tags(f: DicomFile) -> float | None:
@@ -1011,13 +1176,23 @@ def _decode_dataset(f: DicomFile) -> tuple[NDArray, Any]:
     from pydicom.uid import UID
 
     try:
-        ds = pydicom.dcmread(f.path, force=True)
+        with open_bounded(f.path) as fp:  # corrupt lengths must not allocate gigabytes
+            ds = pydicom.dcmread(fp, force=True)
     except Exception as exc:
         raise InputError(f"cannot read the DICOM file ({type(exc).__name__}: {exc})", f.path) from exc
     if not any(k in ds for k in _PIXEL_TAGS.values()):
         raise InputError("truncated DICOM file: the pixel data is missing or cut off", f.path)
     try:
-        arr = ds.pixel_array
+        try:
+            arr = ds.pixel_array
+        except BaseException as exc:  # noqa: BLE001 - a Rust decoder panics with a BaseException
+            if not _is_decoder_panic(exc):
+                raise
+            raise InputError(f"the pixel data decoder failed on this file ({type(exc).__name__}: "
+                             f"{str(exc).splitlines()[0] if str(exc) else 'no message'})",
+                             f.path) from None
+    except InputError:
+        raise
     except Exception as exc:
         ts = UID(f.transfer_syntax)
         name = ts.name if ts.is_valid else f.transfer_syntax
@@ -1035,10 +1210,21 @@ def _decode_dataset(f: DicomFile) -> tuple[NDArray, Any]:
     return arr, ds
 
 
+def _is_decoder_panic(exc: BaseException) -> bool:
+    """A panic of a Rust extension (pyo3's ``PanicException``, e.g. pylibjpeg-rle's RLE
+    decoder on corrupt data), which derives from ``BaseException``, not ``Exception``."""
+    cls = type(exc)
+    return cls.__name__ == "PanicException" and cls.__module__.startswith("pyo3")
+
+
 def _modality_lut(arr: NDArray, ds: Any) -> NDArray:
     from pydicom.pixels import apply_modality_lut
 
-    return np.asarray(apply_modality_lut(arr, ds))
+    try:
+        return np.asarray(apply_modality_lut(arr, ds))
+    except Exception as exc:  # noqa: BLE001 - a malformed LUT (lengths, descriptor...)
+        raise InputError(f"the Modality LUT cannot be applied ({type(exc).__name__}: {exc})",
+                         getattr(ds, "filename", None) or None) from exc
 
 
 def _read_raw(info: SeriesInfo, slices: Sequence[SliceRef], rows: int, cols: int, *, fast: bool,
@@ -1091,15 +1277,28 @@ def _read_raw(info: SeriesInfo, slices: Sequence[SliceRef], rows: int, cols: int
     return raw, lut_out
 
 
-def _apply_rescale(raw: NDArray, slopes: NDArray, intercepts: NDArray) -> NDArray:
+def _apply_rescale(raw: NDArray, slopes: NDArray, intercepts: NDArray,
+                   source: Path | None = None) -> NDArray:
     """Values ``raw * slope + intercept`` per slice.
 
     Integer results (every slope 1, every intercept an integer) are int16 when they fit
     (computed in place when possible), else float32 when exact (|v| <= 2**24), else int32 /
-    float64; any other result is float32.
+    float64; any other result is float32. Raises :class:`InputError` (naming ``source``)
+    when the rescale maps stored values beyond the float32 range (a corrupt header).
     """
+    if raw.size and slopes.size:
+        lo, hi = float(np.nanmin(raw)), float(np.nanmax(raw))
+        with np.errstate(over="ignore", invalid="ignore"):
+            bound = (max(abs(lo), abs(hi)) * float(np.max(np.abs(slopes)))
+                     + float(np.max(np.abs(intercepts))))
+        if not np.isfinite(bound) or bound > float(np.finfo(np.float32).max):
+            raise InputError(
+                f"RescaleSlope {float(np.max(np.abs(slopes))):g} / RescaleIntercept "
+                f"{float(np.max(np.abs(intercepts))):g} map the stored values beyond the range "
+                "of real numbers Intus keeps (about 3.4e38): the header is corrupt", source)
     integral = (np.issubdtype(raw.dtype, np.integer) and np.all(slopes == 1)
-                and np.all(intercepts == np.round(intercepts)))
+                and np.all(intercepts == np.round(intercepts))
+                and float(np.max(np.abs(intercepts), initial=0.0)) < 2.0**31)
     if integral:
         if raw.dtype == np.int16 and not np.any(intercepts):
             return raw
@@ -1133,7 +1332,7 @@ def _apply_rescale(raw: NDArray, slopes: NDArray, intercepts: NDArray) -> NDArra
 
 def _image_metadata(info: SeriesInfo, files: Iterable[DicomFile]) -> dict[str, Any]:
     first = next(iter(files))
-    md: dict[str, Any] = {"source": "dicom", "series_uid": info.uid,
+    md: dict[str, Any] = {"source": "dicom", "series_uid": first.series_uid or info.uid,
                           "series_description": info.description,
                           "series_number": info.number, "modality": info.modality,
                           "transfer_syntax": first.transfer_syntax,
@@ -1152,7 +1351,7 @@ def read_series(info: SeriesInfo, progress: Progress | None = None,
     """
     progress = progress or no_progress()
     cancel = cancel or CancelToken()
-    plan = plan_series(info)
+    plan = plan_series(info, cancel)
     raw, lut = _read_raw(info, plan.slices, plan.rows, plan.cols, fast=fast,
                          progress=progress.sub(0.0, 0.95), cancel=cancel)
     cancel.raise_if_cancelled()
@@ -1160,17 +1359,20 @@ def read_series(info: SeriesInfo, progress: Progress | None = None,
         if np.isnan(lut).any():  # some files with, some without a LUT
             slopes = np.array([s.slope for s in plan.slices])
             icpts = np.array([s.intercept for s in plan.slices])
-            rest = _apply_rescale(raw.copy(), slopes, icpts).astype(np.float64)
+            rest = _apply_rescale(raw.copy(), slopes, icpts, info.source).astype(np.float64)
             lut = np.where(np.isnan(lut), rest, lut)
         values = lut.astype(np.float32) if not np.all(lut == np.round(lut)) or lut.max() > 32767 or lut.min() < -32768 else lut.astype(np.int16)
     else:
         values = _apply_rescale(raw, np.array([s.slope for s in plan.slices], dtype=float),
-                                np.array([s.intercept for s in plan.slices], dtype=float))
+                                np.array([s.intercept for s in plan.slices], dtype=float),
+                                info.source)
     md = _image_metadata(info, info.files)
     warnings = list(plan.warnings)
     if any(f.photometric == "MONOCHROME1" for f in info.files):
         warnings.append("MONOCHROME1 image: high values are meant to be displayed dark")
     md["warnings"] = warnings
+    if plan.spacing_assumed:
+        md[SPACING_ASSUMED] = True
     name = info.description or (f"series {info.number}" if info.number is not None else info.files[0].path.stem)
     progress(1.0, "series loaded")
     return Image(values, plan.geometry, name=name, modality=info.modality, metadata=md)
@@ -1208,7 +1410,7 @@ def _file_kind(f: DicomFile) -> str | None:
 
 
 def _dxa_values(f: DicomFile, arr: NDArray) -> NDArray:
-    return _apply_rescale(arr[None].copy(), np.array([f.slope]), np.array([f.intercept]))
+    return _apply_rescale(arr[None].copy(), np.array([f.slope]), np.array([f.intercept]), f.path)
 
 
 def _read_dxa_files(files: list[DicomFile], source: Path) -> DxaScan:
@@ -1274,7 +1476,8 @@ def _read_dxa_files(files: list[DicomFile], source: Path) -> DxaScan:
         raise InputError("a DXA scan is two single-frame images (bone and soft tissue) or one "
                          "two-frame image", source)
     spacing = soft_f.in_plane_spacing
-    if spacing is None:
+    assumed = spacing is None
+    if assumed:
         spacing = (1.0, 1.0)
         warnings.append("DXA image without PixelSpacing: assuming 1 mm pixels")
     origin = soft_f.ipp if soft_f.ipp is not None else (0.0, 0.0, 0.0)
@@ -1295,6 +1498,8 @@ def _read_dxa_files(files: list[DicomFile], source: Path) -> DxaScan:
                           "soft_description": soft_f.series_description,
                           "bone_description": bone_f.series_description,
                           "warnings": warnings}
+    if assumed:
+        md[SPACING_ASSUMED] = True
     if "age" in pat:
         md["patient_age"] = pat["age"]
     return DxaScan(soft=soft, bone=bone, sex=sex, height_m=height,

@@ -46,6 +46,8 @@ from ..atomic import write_with
 from ..errors import InputError, UnsupportedFormatError
 from ..geometry import Geometry
 from ..labels import Label, LabelMap, LabelTable
+from .limits import (DEFLATE_MAX_RATIO, check_image_bytes, nonregular_reason, open_bounded,
+                     require_regular_file, typed_read_errors)
 
 log = logging.getLogger(__name__)
 
@@ -319,10 +321,55 @@ def read_nrrd(path: str | Path, *, table: LabelTable | None = None, reference: A
     :meth:`LabelTable.default_for`. ``reference`` (Geometry + ``shape``, an Image or a
     LabelMap): lay the result onto that grid (it must share voxel centres).
     """
-    nrrd = _nrrd()
     p = Path(path)
-    if not p.is_file():
-        raise InputError("no such NRRD file", p)
+    require_regular_file(p, "NRRD file")
+    with typed_read_errors(p, "NRRD file"):
+        return _read_nrrd(p, table=table, reference=reference, shape=shape)
+
+
+def _check_nrrd_header(p: Path) -> None:
+    """Validate a NRRD header before its data is read: the declared size against the memory
+    cap and against the bytes the (attached or detached) data file holds."""
+    from nrrd.reader import _determine_datatype
+
+    nrrd = _nrrd()
+    with open(p, "rb") as fh:
+        header = nrrd.read_header(fh)
+        data_start = fh.tell()
+    sizes = [int(s) for s in np.atleast_1d(header.get("sizes", []))]
+    if not sizes or any(s <= 0 for s in sizes):
+        raise InputError(f"NRRD header has unusable sizes {sizes}", p)
+    itemsize = int(_determine_datatype(header).itemsize)
+    nbytes = int(np.prod(sizes, dtype=object)) * itemsize
+    check_image_bytes(nbytes, f"{'x'.join(map(str, sizes))} values of {itemsize} bytes", p)
+    data_file = header.get("data file", header.get("datafile"))
+    if data_file:
+        if str(data_file).upper().startswith("LIST") or "%" in str(data_file):
+            raise UnsupportedFormatError("NRRD with a list of detached data files is not supported", p)
+        target = Path(str(data_file))
+        target = target if target.is_absolute() else p.parent / target
+        require_regular_file(target, "NRRD data file")
+        size = target.stat().st_size
+    else:
+        size = p.stat().st_size - data_start
+    encoding = str(header.get("encoding", "raw")).lower()
+    if encoding == "raw" and nbytes > size:
+        raise InputError(f"NRRD file is truncated: the header declares {nbytes} bytes of data, "
+                         f"the file holds {size}", p)
+    if encoding in ("gzip", "gz", "bzip2", "bz2") and nbytes > DEFLATE_MAX_RATIO * size + (1 << 16):
+        raise InputError(f"the NRRD header declares {nbytes} bytes of data, more than "
+                         f"{size} compressed bytes can hold (corrupt or truncated)", p)
+    if encoding in ("ascii", "text", "txt") and nbytes > max(itemsize, 8) * (size // 2 + 1):
+        raise InputError("NRRD text data is shorter than its header declares", p)
+
+
+def _read_nrrd(p: Path, *, table: LabelTable | None, reference: Any,
+               shape: Sequence[int] | None) -> LabelMap:
+    nrrd = _nrrd()
+    try:
+        _check_nrrd_header(p)
+    except (OSError, ValueError, TypeError, KeyError, nrrd.NRRDError) as e:
+        raise InputError(f"not a readable NRRD file: {e}", p) from e
     try:
         data, header = nrrd.read(str(p), index_order="C")
     except Exception as e:  # noqa: BLE001 - pynrrd raises NRRDError, ValueError, zlib errors...
@@ -627,15 +674,21 @@ def _segment_description(labelmap: LabelMap, number: int, value: int):
 
 def write_dicom_seg(labelmap: LabelMap, path: str | Path, source: Any, *,
                     series_description: str | None = None, series_number: int = 900,
-                    content_creator: str | None = None) -> Path:
+                    content_creator: str | None = None,
+                    deidentify: Any = False) -> Path:
     """Write ``labelmap`` as a DICOM Segmentation (BINARY) referencing ``source``.
 
     ``source``: the source images as pydicom datasets, file paths, one file or a folder
     (one series of it must match the label map grid; for a 2-D map, a projection image of
     the same size). ``path``: a ``.dcm`` file, or a folder (the file is then
     ``SEG_<SOPInstanceUID>.dcm`` in it). Returns the written file's path. Atomic.
+    ``deidentify``: True (this run's pseudonyms) or a :class:`~engine.io.deidentify.Pseudonymizer`
+    replaces the patient and study identifiers the SEG copies from its source (see
+    :mod:`engine.io.deidentify`); the source files are not changed.
     """
     import highdicom as hd
+
+    from .deidentify import Pseudonymizer, run_pseudonymizer
 
     p = Path(path)
     dsets = _load_datasets(source)
@@ -657,6 +710,9 @@ def write_dicom_seg(labelmap: LabelMap, path: str | Path, source: Any, *,
             if kw in src[0]:
                 delattr(src[0], kw)
         seg_arr = seg_arr[0]
+    if deidentify:
+        pseud = deidentify if isinstance(deidentify, Pseudonymizer) else run_pseudonymizer()
+        src = [pseud.deidentified_copy(d) for d in src]
     sop_uid = hd.UID()
     kwargs: dict[str, Any] = {}
     if content_creator:
@@ -678,12 +734,14 @@ def write_dicom_seg(labelmap: LabelMap, path: str | Path, source: Any, *,
                 software_versions=_software_version(),
                 device_serial_number="0",
                 series_description=(series_description or f"SEG {labelmap.name}")[:64],
-                content_label=re.sub(r"[^A-Z0-9_ ]", "_", labelmap.name.upper())[:16] or "LABELS",
+                content_label=re.sub(r"[^A-Z0-9_ ]", "_", labelmap.name.upper())[:16].strip(" _") or "LABELS",
                 content_description=f"Intus label map {labelmap.name}"[:64],
                 **kwargs,
             )
         except (ValueError, TypeError, AttributeError, KeyError) as e:
             raise InputError(f"cannot build a DICOM-SEG from these source images: {e}") from e
+    if projection:  # General Image: type 2C when there is no frame of reference
+        seg.PatientOrientation = getattr(ordered[0], "PatientOrientation", "")
     if p.suffix.lower() not in DICOM_SUFFIXES:
         p = p / f"SEG_{sop_uid}.dcm"
     write_with(p, lambda tmp: seg.save_as(str(tmp), enforce_file_format=True))
@@ -713,13 +771,20 @@ def read_dicom_seg(path: str | Path, *, table: LabelTable | None = None, referen
     plane positions (a projection image) becomes a ``(1, rows, cols)`` map on the
     reference or on a coronal DXA geometry with the SEG's pixel spacing.
     """
+    p = _find_seg_file(Path(path))
+    with typed_read_errors(p, "DICOM-SEG file"):
+        return _read_dicom_seg(p, table=table, reference=reference, shape=shape)
+
+
+def _read_dicom_seg(p: Path, *, table: LabelTable | None, reference: Any,
+                    shape: Sequence[int] | None) -> LabelMap:
     pydicom = _pydicom()
     import highdicom as hd
     from pydicom.pixels import iter_pixels
 
-    p = _find_seg_file(Path(path))
     try:
-        ds = pydicom.dcmread(p, stop_before_pixels=True)
+        with open_bounded(p) as fp:
+            ds = pydicom.dcmread(fp, stop_before_pixels=True)
     except Exception as e:  # noqa: BLE001
         raise InputError(f"not a readable DICOM file: {e}", p) from e
     if str(getattr(ds, "SOPClassUID", "")) != SEG_SOP_CLASS:
@@ -729,6 +794,15 @@ def read_dicom_seg(path: str | Path, *, table: LabelTable | None = None, referen
     seg_type = str(getattr(ds, "SegmentationType", "BINARY")).upper()
     n_frames = int(getattr(ds, "NumberOfFrames", 1) or 1)
     rows, cols = int(ds.Rows), int(ds.Columns)
+    if n_frames < 1 or rows < 1 or cols < 1:
+        raise InputError(f"SEG declares an empty image ({n_frames} frames of {cols}x{rows})", p)
+    bits = int(getattr(ds, "BitsAllocated", 1) or 1)
+    declared = rows * cols * n_frames * max(bits, 1) // 8
+    if str(getattr(getattr(ds, "file_meta", None), "TransferSyntaxUID", "")) in (
+            "1.2.840.10008.1.2", "1.2.840.10008.1.2.1") and declared > p.stat().st_size:
+        raise InputError(f"SEG is truncated: {n_frames} frames of {cols}x{rows} pixels need "
+                         f"{declared} bytes, the file has {p.stat().st_size}", p)
+    check_image_bytes(rows * cols * n_frames, f"{n_frames} SEG frames of {cols}x{rows} pixels", p)
     shared = _item(ds, "SharedFunctionalGroupsSequence")
     per_frame = list(getattr(ds, "PerFrameFunctionalGroupsSequence", []) or [None] * n_frames)
     if len(per_frame) != n_frames:
@@ -804,11 +878,13 @@ def read_dicom_seg(path: str | Path, *, table: LabelTable | None = None, referen
         origin = inplane[0] + d.min() * normal
         geometry = Geometry(origin=origin, spacing=(ps[1], ps[0], sbs),
                             direction=np.stack([row, col, normal], axis=1))
+    check_image_bytes(nk * rows * cols, f"a {cols}x{rows}x{nk} label grid", p)
     arr = np.zeros((nk, rows, cols), dtype=np.uint8)
     max_frac = float(getattr(ds, "MaximumFractionalValue", 255) or 255)
     overlap = 0
+    fp = open_bounded(p)
     try:
-        frames = iter_pixels(p)
+        frames = iter_pixels(fp)
         for f_idx, frame in enumerate(frames):
             frame = np.asarray(frame)
             k = k_of_frame[f_idx]
@@ -829,6 +905,8 @@ def read_dicom_seg(path: str | Path, *, table: LabelTable | None = None, referen
             arr[k][mask] = value
     except (ValueError, NotImplementedError, RuntimeError) as e:
         raise UnsupportedFormatError(f"SEG pixel data cannot be decoded: {e}", p) from e
+    finally:
+        fp.close()
     if overlap:
         _warn(messages, f"{p.name}: segments overlap in {overlap} voxels; the later segment wins there")
     ref_g, ref_shape = _as_grid(reference, shape)
@@ -856,17 +934,16 @@ def read_dicom_seg(path: str | Path, *, table: LabelTable | None = None, referen
 
 
 def _find_seg_file(p: Path) -> Path:
-    if p.is_file():
-        return p
     if not p.is_dir():
-        raise InputError("no such DICOM-SEG file or folder", p)
+        return require_regular_file(p, "DICOM-SEG file")
     pydicom = _pydicom()
     found = []
     for f in sorted(p.rglob("*")):
-        if not f.is_file() or f.name.startswith("."):
+        if f.name.startswith(".") or nonregular_reason(f) is not None:
             continue
         try:
-            ds = pydicom.dcmread(f, stop_before_pixels=True, specific_tags=["SOPClassUID"])
+            with open_bounded(f) as fp:
+                ds = pydicom.dcmread(fp, stop_before_pixels=True, specific_tags=["SOPClassUID"])
         except Exception:  # noqa: BLE001
             continue
         if str(getattr(ds, "SOPClassUID", "")) == SEG_SOP_CLASS:
@@ -916,9 +993,12 @@ def read_labels_any(path: str | Path, reference: Any = None, *, shape: Sequence[
     return read_dicom_seg(p, table=table, reference=reference, shape=shape)
 
 
-def write_labels_any(labelmap: LabelMap, path: str | Path, source: Any = None) -> Path:
+def write_labels_any(labelmap: LabelMap, path: str | Path, source: Any = None, *,
+                     deidentify: bool = False) -> Path:
     """Write ``labelmap`` as NIfTI, NRRD / ``.seg.nrrd`` or DICOM-SEG (by name); returns the
-    file written. ``source`` (DICOM-SEG only): the source images, see :func:`write_dicom_seg`."""
+    file written. ``source`` and ``deidentify`` (DICOM-SEG only): the source images and
+    whether to pseudonymise the identifiers copied from them, see :func:`write_dicom_seg`
+    (NIfTI and NRRD files carry no patient identifiers)."""
     p = Path(path)
     kind = _kind(p)
     if kind == "nifti":
@@ -929,7 +1009,7 @@ def write_labels_any(labelmap: LabelMap, path: str | Path, source: Any = None) -
     if kind == "nrrd":
         write_nrrd(labelmap, p)
         return p
-    return write_dicom_seg(labelmap, p, source)
+    return write_dicom_seg(labelmap, p, source, deidentify=deidentify)
 
 
 __all__ = (

@@ -26,6 +26,7 @@ from numpy.typing import NDArray
 from ..atomic import write_with
 from ..errors import InputError, UnsupportedFormatError
 from ..mesh import Mesh
+from .limits import require_regular_file, typed_read_errors
 
 SUFFIXES = (".ply", ".obj", ".stl")
 
@@ -139,15 +140,19 @@ def read_mesh(path: str | Path) -> Mesh:
     """
     p = Path(path)
     kind = _suffix(p)
-    if not p.is_file():
-        raise InputError("no such mesh file", p)
+    require_regular_file(p, "mesh file")
+    with typed_read_errors(p, f"{kind[1:].upper()} mesh file"):
+        return _read_mesh(p, kind)
+
+
+def _read_mesh(p: Path, kind: str) -> Mesh:
     name, color = p.name[: -len(p.suffix)] or "mesh", None
     if kind == ".ply":
         head = _ply_header(p)
         name = head.get("name", name)
         color = head.get("color")
         fast = _read_ply_fast(p, head)
-        v, f = fast if fast is not None else _read_vtk(p, kind)
+        v, f = fast if fast is not None else _read_ply_general(p, head)
     else:
         v, f = _read_vtk(p, kind)
     mesh = Mesh(v, f, name=name)
@@ -193,7 +198,41 @@ def _ply_header(p: Path) -> dict:
             out["elements"][-1]["props"].append(parts[1:])
     if "format" not in out:
         raise InputError("PLY header has no format line", p)
+    _check_ply_counts(p, out)
     return out
+
+
+def _check_ply_counts(p: Path, head: dict) -> None:
+    """Element counts the data after the header cannot hold (checked before any reader
+    allocates for them): each record needs at least one byte per scalar property and per
+    list count when binary, two characters per property when ASCII."""
+    if head["format"] not in ("ascii", "binary_little_endian", "binary_big_endian"):
+        raise InputError(f"PLY format {head['format']!r} is not ascii or binary", p)
+    for el in head["elements"]:
+        for pr in el["props"]:
+            # VTK's PLY reader crashes on malformed property lines: check them here
+            ok = (len(pr) == 2 and pr[0] in _PLY_TYPES) or (
+                len(pr) == 4 and pr[0] == "list" and pr[1] in _PLY_TYPES and pr[2] in _PLY_TYPES
+                and _PLY_TYPES[pr[1]][0] in "iu" and _PLY_TYPES[pr[2]][0] in "iu")
+            if not ok:
+                raise InputError(f"PLY header line 'property {' '.join(pr)}' is malformed", p)
+    size = p.stat().st_size - head["offset"]
+    binary = head["format"] != "ascii"
+    need = 0
+    for el in head["elements"]:
+        if el["count"] < 0:
+            raise InputError(f"PLY element {el['name']!r} has a negative count", p)
+        per = 0
+        for pr in el["props"]:
+            if binary:
+                t = pr[1] if pr and pr[0] == "list" and len(pr) > 1 else (pr[0] if pr else "")
+                per += int(_PLY_TYPES.get(t, "u1")[1])
+            else:
+                per += 2
+        need += el["count"] * max(per, 1)
+    if need > size:
+        raise InputError(f"PLY file is truncated or corrupt: its header declares at least "
+                         f"{need} bytes of data, the file holds {size}", p)
 
 
 def _read_ply_fast(p: Path, head: dict) -> tuple[NDArray, NDArray] | None:
@@ -240,6 +279,97 @@ def _read_ply_fast(p: Path, head: dict) -> tuple[NDArray, NDArray] | None:
     if f.size and (f.min() < 0 or f.max() >= nv):
         raise InputError(f"PLY face indices out of range 0..{nv - 1}", p)
     return v, f
+
+
+def _read_ply_general(p: Path, head: dict) -> tuple[NDArray, NDArray]:
+    """Any ASCII or binary PLY with a ``vertex`` element (x, y, z) and a ``face`` element
+    holding one list property; other elements are skipped. Polygons are split into
+    triangle fans. Face indices are checked against the vertex count (VTK's PLY reader
+    crashes on out-of-range indices, so it is not used)."""
+    data = p.read_bytes()[head["offset"]:]
+    fmt = head["format"]
+    verts: NDArray | None = None
+    faces: list[NDArray] = []
+    if fmt == "ascii":
+        tokens = data.split()
+        pos = 0
+        for el in head["elements"]:
+            props, count = el["props"], el["count"]
+            lists = [pr for pr in props if pr[0] == "list"]
+            if not lists:
+                n = count * len(props)
+                if pos + n > len(tokens):
+                    raise InputError(f"PLY file is truncated (element {el['name']!r})", p)
+                if el["name"] == "vertex":
+                    try:
+                        block = np.array(tokens[pos:pos + n], dtype=np.float64).reshape(count, len(props))
+                    except ValueError:
+                        raise InputError("PLY vertex data is not numeric", p) from None
+                    verts = _ply_xyz(block, [pr[1] for pr in props], p)
+                pos += n
+                continue
+            if el["name"] != "face" or len(props) != 1:
+                raise UnsupportedFormatError(f"PLY element {el['name']!r} with list properties "
+                                             "is not supported", p)
+            for _ in range(count):
+                if pos >= len(tokens):
+                    raise InputError("PLY file is truncated (face data)", p)
+                try:
+                    k = int(tokens[pos])
+                    idx = np.array(tokens[pos + 1:pos + 1 + k], dtype=np.int64)
+                except ValueError:
+                    raise InputError("PLY face data is not integer", p) from None
+                if k < 0 or len(idx) != k:
+                    raise InputError("PLY face data is truncated or malformed", p)
+                faces.append(idx)
+                pos += 1 + k
+    else:
+        end = "<" if fmt == "binary_little_endian" else ">"
+        pos = 0
+        for el in head["elements"]:
+            props, count = el["props"], el["count"]
+            if not any(pr[0] == "list" for pr in props):
+                dt = np.dtype([(pr[1], end + _PLY_TYPES[pr[0]]) for pr in props])
+                n = count * dt.itemsize
+                if pos + n > len(data):
+                    raise InputError(f"PLY file is truncated (element {el['name']!r})", p)
+                if el["name"] == "vertex":
+                    rec = np.frombuffer(data, dtype=dt, count=count, offset=pos)
+                    names = [pr[1] for pr in props]
+                    block = np.stack([rec[nm].astype(np.float64) for nm in names], axis=1) \
+                        if count else np.zeros((0, len(names)))
+                    verts = _ply_xyz(block, names, p)
+                pos += n
+                continue
+            if el["name"] != "face" or len(props) != 1:
+                raise UnsupportedFormatError(f"PLY element {el['name']!r} with list properties "
+                                             "is not supported", p)
+            _, ctype, itype, _name = props[0]
+            cdt, idt = np.dtype(end + _PLY_TYPES[ctype]), np.dtype(end + _PLY_TYPES[itype])
+            for _ in range(count):
+                if pos + cdt.itemsize > len(data):
+                    raise InputError("PLY file is truncated (face data)", p)
+                k = int(np.frombuffer(data, dtype=cdt, count=1, offset=pos)[0])
+                pos += cdt.itemsize
+                if k < 0 or pos + k * idt.itemsize > len(data):
+                    raise InputError("PLY face data is truncated or malformed", p)
+                faces.append(np.frombuffer(data, dtype=idt, count=k, offset=pos).astype(np.int64))
+                pos += k * idt.itemsize
+    if verts is None or not len(verts):
+        raise InputError("file holds no mesh vertices", p)
+    tris = [np.stack([np.full(len(f) - 2, f[0]), f[1:-1], f[2:]], axis=1) for f in faces if len(f) >= 3]
+    f = np.concatenate(tris).astype(np.int64) if tris else np.zeros((0, 3), dtype=np.int64)
+    if f.size and (f.min() < 0 or f.max() >= len(verts)):
+        raise InputError(f"PLY face indices out of range 0..{len(verts) - 1}", p)
+    return verts, f
+
+
+def _ply_xyz(block: NDArray, names: list[str], p: Path) -> NDArray:
+    try:
+        cols = [names.index(c) for c in ("x", "y", "z")]
+    except ValueError:
+        raise InputError("PLY vertices have no x, y, z properties", p) from None
+    return np.ascontiguousarray(block[:, cols], dtype=np.float64)
 
 
 class _ErrorCatcher:

@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import gzip
 import json
+import struct
 import zlib
 from pathlib import Path
 from typing import Any
@@ -43,6 +44,7 @@ from ..errors import InputError, UnsupportedFormatError
 from ..geometry import Geometry
 from ..image import Image
 from ..labels import LabelMap, LabelTable
+from .limits import DEFLATE_MAX_RATIO, check_image_bytes, require_regular_file
 
 #: RAS <-> LPS flip (its own inverse), as a 4x4 homogeneous matrix
 FLIP_4 = np.diag([-1.0, -1.0, 1.0, 1.0])
@@ -84,19 +86,87 @@ def _stem(path: Path) -> str:
 def _load(path: Path):
     """The nibabel image of ``path`` (a NIfTI-1/2 single file or pair) or an InputError."""
     nib = _nib()
-    if not path.exists():
-        raise InputError("no such file", path)
-    if path.is_dir():
-        raise InputError("is a folder, not a NIfTI file", path)
+    require_regular_file(path, "NIfTI file")
+    _check_extensions(path)
     try:
         img = nib.load(str(path), mmap=False)
     except nib.filebasedimages.ImageFileError as e:
         raise InputError(f"not a NIfTI file ({e})", path) from e
     except _read_errors() as e:
         raise InputError(f"cannot read the NIfTI header: {e}", path) from e
+    except Exception as e:  # noqa: BLE001 - nibabel on a hostile header / extension raises
+        # anything: ExpatError and Cifti2HeaderError (corrupt CIFTI XML), OverflowError
+        # (vox_offset=inf), KeyError (unknown codes)...
+        raise InputError(f"cannot read the NIfTI header ({type(e).__name__}: {e})", path) from e
     if not isinstance(img, (nib.Nifti1Pair, nib.Nifti2Pair)):
         raise InputError(f"not a NIfTI file (nibabel reads it as {type(img).__name__})", path)
     return img
+
+
+def _check_extensions(path: Path) -> None:
+    """Walk the header extensions before nibabel does: it reads each extension's declared
+    size in one piece, so a corrupt 2 GB ``esize`` in a tiny file would allocate 2 GB.
+    Each extension must lie before ``vox_offset`` and within the bytes the file holds
+    (for ``.gz``, what deflate can expand it to). Files this cannot parse are left to
+    nibabel's own checks."""
+    size = path.stat().st_size
+    gz = path.name.lower().endswith(".gz")
+    try:
+        with open(path, "rb") as fh:
+            head = fh.read(1 << 20)
+    except OSError:
+        return
+    if gz:  # the start of the stream, whatever its end (truncated, bad CRC) holds
+        head = _gunzip_prefix(head, 1 << 20)
+    if len(head) < 352:
+        return
+    for order in "<>":
+        hsize = struct.unpack_from(order + "i", head, 0)[0]
+        if hsize in (348, 540):
+            break
+    else:
+        return
+    # the byte order nibabel will read the header in (AnalyzeHeader.guessed_endian)
+    dim0 = struct.unpack_from("<h", head, 40)[0] if hsize == 348 else struct.unpack_from("<q", head, 16)[0]
+    if dim0 == 0:
+        endian = order
+    else:
+        endian = "<" if 1 <= dim0 <= 7 else ">"
+    total = DEFLATE_MAX_RATIO * size + (1 << 16) if gz else size
+    if hsize == 348:
+        vox, single = float(struct.unpack_from(endian + "f", head, 108)[0]), head[344:347] == b"n+1"
+    else:
+        vox, single = float(struct.unpack_from(endian + "q", head, 168)[0]), head[4:7] == b"n+2"
+    if single and (not np.isfinite(vox) or vox < 0 or vox > total):
+        raise InputError(f"NIfTI header has an invalid vox_offset {vox!r} (the file holds "
+                         f"{size} bytes)", path)
+    pos = hsize + 4
+    if len(head) < pos or head[hsize] == 0:
+        return
+    # nibabel reads extensions up to vox_offset, or to the end when it is below the header
+    limit = int(min(vox, total)) if single and vox >= pos + 16 else int(total)
+    while pos + 16 <= limit and pos + 8 <= len(head):
+        esize = struct.unpack_from(endian + "i", head, pos)[0]
+        if esize < 8 or pos + esize > limit:
+            raise InputError(f"NIfTI header extension at byte {pos} has an invalid size "
+                             f"{esize} (corrupt header)", path)
+        pos += esize
+
+
+def _gunzip_prefix(data: bytes, limit: int) -> bytes:
+    """Up to ``limit`` bytes decompressed from the start of a gzip stream, keeping what
+    precedes a corrupt or truncated part (fed in small pieces, so an error at the end
+    loses little)."""
+    d = zlib.decompressobj(16 + zlib.MAX_WBITS)
+    out = bytearray()
+    for i in range(0, len(data), 256):
+        try:
+            out += d.decompress(data[i:i + 256], limit - len(out))
+        except zlib.error:
+            break
+        if len(out) >= limit or d.eof:
+            break
+    return bytes(out)
 
 
 def _intus_extension(header) -> dict[str, Any]:
@@ -132,7 +202,12 @@ def _ras_affine(img, warnings: list[str]) -> NDArray[np.float64]:
             warnings.append("no sform or qform orientation in the file: assumed axes along "
                             "scanner x, y, z (NIfTI method 1) with the origin at voxel 0; "
                             "left/right may be wrong")
-    unit = hdr.get_xyzt_units()[0]
+    try:
+        unit = hdr.get_xyzt_units()[0]
+    except (KeyError, ValueError, TypeError):
+        unit = "unknown"
+        warnings.append(f"unknown spatial unit code {int(hdr['xyzt_units'])} in the header: "
+                        "assumed mm")
     scale = _UNIT_TO_MM.get(unit, 1.0)
     if scale != 1.0:
         aff = aff.copy()
@@ -160,7 +235,17 @@ def _scaled(raw: NDArray, slope: float | None, inter: float | None) -> NDArray:
     inter = 0.0 if inter is None or not np.isfinite(inter) else float(inter)
     if slope == 1.0 and inter == 0.0:
         return raw
-    if np.issubdtype(raw.dtype, np.integer) and slope.is_integer() and inter.is_integer():
+    if raw.size:
+        with np.errstate(over="ignore", invalid="ignore"):
+            amax = float(np.nanmax(np.abs(raw.astype(np.float64, copy=False))))
+            bound = amax * abs(slope) + abs(inter)
+        if not np.isfinite(bound):
+            raise InputError(f"scl_slope {slope:g} / scl_inter {inter:g} map the stored values "
+                             "beyond the range of real numbers: the header is corrupt")
+    else:
+        bound = abs(inter)
+    if np.issubdtype(raw.dtype, np.integer) and slope.is_integer() and inter.is_integer() \
+            and bound < 2.0**62:
         out = raw.astype(np.int64) * int(slope) + int(inter)
         lo, hi = (int(out.min()), int(out.max())) if out.size else (0, 0)
         for dt in (raw.dtype, np.dtype(np.int16), np.dtype(np.int32)):
@@ -169,7 +254,36 @@ def _scaled(raw: NDArray, slope: float | None, inter: float | None) -> NDArray:
                 return out.astype(dt)
         return out.astype(np.float64)
     dt = np.float64 if raw.dtype in (np.float64, np.int32, np.uint32, np.int64, np.uint64) else np.float32
+    if bound > float(np.finfo(np.float32).max):
+        dt = np.float64
     return (raw.astype(dt) * dt(slope) + dt(inter)).astype(dt)
+
+
+def _check_declared_size(img, shape: tuple[int, ...], dtype: np.dtype, path: Path) -> None:
+    """Refuse, before anything is allocated, a header whose voxel data cannot be in the file:
+    a non-finite or negative ``vox_offset``, more bytes than an uncompressed file holds (or
+    than deflate can expand a ``.gz`` file to), or more than the memory cap."""
+    nbytes = int(np.prod(shape, dtype=object)) * int(dtype.itemsize)
+    check_image_bytes(nbytes, f"{'x'.join(str(s) for s in shape)} voxels of {dtype}", path)
+    try:
+        offset = float(img.header["vox_offset"])
+    except (KeyError, ValueError, TypeError):
+        offset = 0.0
+    if not np.isfinite(offset) or offset < 0 or offset > 2.0**62:
+        raise InputError(f"NIfTI header has an invalid vox_offset {offset!r}", path)
+    image_file = img.file_map["image"].filename or str(path)
+    try:
+        size = Path(image_file).stat().st_size
+    except OSError as e:
+        raise InputError(f"cannot read the NIfTI voxel data: {e.strerror or e}", image_file) from e
+    gz = str(image_file).lower().endswith((".gz", ".bz2", ".zst"))
+    if gz:
+        if nbytes > DEFLATE_MAX_RATIO * size + (1 << 16):
+            raise InputError(f"the header declares {nbytes} bytes of voxel data, more than this "
+                             f"{size}-byte compressed file can hold (corrupt or truncated)", path)
+    elif int(offset) + nbytes > size:
+        raise InputError(f"NIfTI file is truncated: the header declares {nbytes} bytes of voxel "
+                         f"data at offset {int(offset)}, the file has {size} bytes", path)
 
 
 def _read_array(img, path: Path, warnings: list[str]) -> NDArray:
@@ -185,10 +299,13 @@ def _read_array(img, path: Path, warnings: list[str]) -> NDArray:
     if len(shape) == 5 and shape[4] > 1:
         raise UnsupportedFormatError(f"NIfTI image has {shape[4]} values per voxel "
                                      f"(dimensions {shape}); only scalar images are read", path)
+    _check_declared_size(img, shape, dtype, path)
     try:
         raw = np.asarray(img.dataobj.get_unscaled())
     except _read_errors() as e:
         raise InputError(f"NIfTI voxel data is truncated or unreadable: {e}", path) from e
+    except Exception as e:  # noqa: BLE001 - nibabel on hostile offsets / sizes (OverflowError...)
+        raise InputError(f"NIfTI voxel data is unreadable ({type(e).__name__}: {e})", path) from e
     if raw.ndim > 3:
         n = int(np.prod(raw.shape[3:]))
         if n > 1:

@@ -25,6 +25,7 @@ from ..atomic import atomic_path
 from ..dxa import DxaScan, coronal_geometry
 from ..errors import InputError, UnsupportedFormatError
 from ..image import Image
+from .limits import check_image_bytes, require_regular_file, typed_read_errors
 
 PNG_SUFFIXES = (".png",)
 TIFF_SUFFIXES = (".tif", ".tiff")
@@ -70,6 +71,9 @@ def _read_png(path: Path, warnings: list[str]) -> tuple[NDArray, dict[str, str]]
 
     try:
         with PILImage.open(path) as im:
+            w, h = im.size
+            check_image_bytes(int(w) * int(h) * max(len(im.getbands()), 1) * 4,
+                              f"a {w}x{h} image", path)
             im.load()
             mode = im.mode
             text = {str(k): str(v) for k, v in getattr(im, "text", {}).items()}
@@ -106,6 +110,9 @@ def _read_tiff(path: Path, warnings: list[str]) -> NDArray:
             if len(tf.pages) > 1:
                 warnings.append(f"TIFF file holds {len(tf.pages)} pages; only the first was read")
             page = tf.pages[0]
+            check_image_bytes(int(np.prod(page.shape, dtype=object)) * int(page.dtype.itemsize)
+                              if page.dtype is not None else 0,
+                              f"a {'x'.join(map(str, page.shape))} TIFF page", path)
             a = page.asarray()
             photometric = getattr(page, "photometric", None)
             samples = int(getattr(page, "samplesperpixel", 1))
@@ -136,10 +143,12 @@ def read_raster(path: str | Path, spacing: Sequence[float]) -> Image:
     """
     p = Path(path)
     row, col = _check_spacing(spacing, p)
-    if not p.exists():
-        raise InputError("no such file", p)
-    if p.is_dir():
-        raise InputError("is a folder, not an image file", p)
+    require_regular_file(p, "image file")
+    with typed_read_errors(p, "image file"):
+        return _read_raster(p, row, col)
+
+
+def _read_raster(p: Path, row: float, col: float) -> Image:
     warnings: list[str] = []
     text: dict[str, str] = {}
     name = p.name.lower()
