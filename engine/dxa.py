@@ -14,7 +14,7 @@ import numpy as np
 
 from .errors import InputError
 from .geometry import Geometry
-from .image import Image
+from .image import SPACING_ASSUMED, Image
 
 #: direction of a coronal DXA image: columns -> +L, rows -> -S (inferior), normal -> +P
 CORONAL_DIRECTION = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]])
@@ -50,6 +50,14 @@ class DxaScan:
             raise InputError(f"DXA images must be 2-D, got shape {self.soft.shape}")
         if self.sex is not None and self.sex not in ("F", "M"):
             self.sex = None
+        if self.metadata.get(SPACING_ASSUMED):  # e.g. a study reloaded: both images say so too
+            for im in (self.soft, self.bone):
+                im.metadata[SPACING_ASSUMED] = True
+
+    @property
+    def spacing_assumed(self) -> bool:
+        """Whether the pixel spacing is a 1 mm guess (the file had no PixelSpacing)."""
+        return bool(self.metadata.get(SPACING_ASSUMED)) or self.soft.spacing_assumed or self.bone.spacing_assumed
 
     @property
     def geometry(self) -> Geometry:

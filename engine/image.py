@@ -13,6 +13,11 @@ from numpy.typing import NDArray
 from .errors import InputError
 from .geometry import Geometry
 
+#: ``metadata`` key set to ``True`` when the file stated no in-plane pixel spacing (DICOM
+#: without PixelSpacing / ImagerPixelSpacing) and 1 mm pixels were assumed: every size in mm
+#: measured on the image is then off by an unknown scale (see :mod:`engine.io.spacing`)
+SPACING_ASSUMED = "spacing_assumed"
+
 
 @dataclass
 class Image:
@@ -43,6 +48,11 @@ class Image:
     @property
     def is_2d(self) -> bool:
         return self.array.shape[0] == 1
+
+    @property
+    def spacing_assumed(self) -> bool:
+        """Whether the in-plane pixel spacing is a 1 mm guess (:data:`SPACING_ASSUMED`)."""
+        return bool(self.metadata.get(SPACING_ASSUMED))
 
     def value_range(self) -> tuple[float, float]:
         """(min, max) of the finite values."""

@@ -42,18 +42,28 @@ def kind_of(path: str | Path) -> str:
 
 def open_path(path: str | Path, *, series_uid: str | None = None,
               spacing: tuple[float, float] | None = None,
-              progress: Progress | None = None, cancel: CancelToken | None = None) -> Study:
+              progress: Progress | None = None, cancel: CancelToken | None = None,
+              scanned: list | None = None) -> Study:
     """Load ``path`` as a study.
 
     ``series_uid`` picks one series of a DICOM folder holding several (default: the
-    largest); ``spacing`` (row, column mm) is needed for PNG/TIFF images.
+    largest); ``scanned``: the folder's series as :func:`.dicom.scan` returned them (when
+    the caller scanned it already, e.g. to let the user choose: it is not scanned again);
+    ``spacing`` (row, column mm) is needed for PNG/TIFF images, and gives the
+    pixel spacing of DICOM images and DXA scans whose file has none
+    (:func:`.spacing.apply_pixel_spacing`; an error for files that state theirs).
     """
     progress = progress or no_progress()
     cancel = cancel or CancelToken()
     p = Path(path)
     kind = kind_of(p)
     if kind == "study":
-        return Study.load(p)
+        st = Study.load(p)
+        if spacing is not None:
+            from .spacing import apply_pixel_spacing
+
+            apply_pixel_spacing(st, spacing)
+        return st
     st = Study(name=p.name.split(".")[0] or "study", root=None)
     if kind == "nifti":
         from .nifti import read_image
@@ -76,10 +86,14 @@ def open_path(path: str | Path, *, series_uid: str | None = None,
     else:
         from . import dicom
 
-        series = dicom.scan(p, progress=progress.sub(0, 0.3), cancel=cancel)
+        series = scanned if scanned is not None else dicom.scan(p, progress=progress.sub(0, 0.3), cancel=cancel)
         _add_dicom(st, series, series_uid, progress.sub(0.3, 1.0), cancel)
     if kind in ("nifti", "raster"):
         st.warnings.extend(st.images[-1].metadata.get("warnings", []))
+    if spacing is not None and kind != "raster":
+        from .spacing import apply_pixel_spacing
+
+        apply_pixel_spacing(st, spacing)
     progress(1.0, "loaded")
     return st
 
@@ -112,6 +126,10 @@ def info(path: str | Path, *, series_uid: str | None = None,
         series_list = [s.summary() for s in series]
         st = Study(name=p.name)
         _add_dicom(st, series, series_uid)
+        if spacing is not None:
+            from .spacing import apply_pixel_spacing
+
+            apply_pixel_spacing(st, spacing)
     else:
         st = open_path(p, spacing=spacing)
     if st.images:
@@ -148,6 +166,10 @@ def info(path: str | Path, *, series_uid: str | None = None,
         out["study"] = {"name": st.name, "images": [i.name for i in st.images],
                         "labels": [l.name for l in st.labels], "meshes": [m.name for m in st.meshes],
                         "dxa": st.dxa is not None}
+    from .spacing import assumed_spacing_items
+
+    if assumed_spacing_items(st):
+        out["spacing_assumed"] = True
     if series_list:
         out["series"] = series_list
     if st.warnings:
