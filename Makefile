@@ -4,7 +4,7 @@ VENV ?= .venv
 PY := $(VENV)/bin/python
 PYTEST_ARGS ?=
 
-.PHONY: run test bootstrap demo bench clean
+.PHONY: run test bootstrap demo bench package clean
 
 bootstrap:
 	@bash scripts/bootstrap.sh
@@ -19,7 +19,11 @@ demo: bootstrap
 	$(VENV)/bin/intus demo --out demo
 
 bench: bootstrap
-	@for b in benchmarks/*.py; do echo "== $$b"; $(PY) $$b || exit 1; done
+	@for b in benchmarks/[!_]*.py; do echo "== $$b"; $(PY) $$b || exit 1; done
+
+# the desktop application (PyInstaller one-folder build, .tar.gz and .deb, smoke-tested): packaging/build.sh
+package: bootstrap
+	@bash packaging/build.sh
 
 clean:
 	rm -rf $(VENV) .pytest_cache

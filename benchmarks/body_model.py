@@ -33,6 +33,8 @@ from intus.engine.fitting.dxa import fit_dxa, lying_pose  # noqa: E402
 from intus.engine.fitting.points import fit_points, surface_samples  # noqa: E402
 from intus.engine.fitting.silhouette import silhouette  # noqa: E402
 
+from _results import scalars, write_result  # noqa: E402
+
 
 def best(fn, repeat: int) -> float:
     times = []
@@ -53,6 +55,7 @@ def main() -> None:
     print(f"Anny construction (cached): {time.perf_counter() - t:.2f} s "
           f"({model.num_vertices} vertices, {model.num_joints} joints)")
 
+    numbers: dict = {"forward": []}
     for threads in (1, 2):
         with cpu_fit_mode(threads=threads):
             for batch in (1, 16):
@@ -73,6 +76,8 @@ def main() -> None:
                 a, b = best(fwd, 5 * args.repeat), best(fwd_bwd, 5 * args.repeat)
                 print(f"forward  batch {batch:2d}, {threads} thread(s): {a * 1e3:7.1f} ms   "
                       f"forward+backward: {b * 1e3:7.1f} ms   ({a * 1e3 / batch:.1f} ms per body)")
+                numbers["forward"].append({"threads": threads, "batch": batch, "forward_ms": a * 1e3,
+                                           "forward_backward_ms": b * 1e3})
 
     truth = dict(gender=0.0, age=0.8, muscle=0.6, weight=0.7, height=0.45, proportions=0.4)
     s = model.shape_from_dict(truth)
@@ -95,6 +100,9 @@ def main() -> None:
     print(f"DXA fit (1450x600 px at 1.5 mm, {fit.metrics['iterations']} iterations): {sec:.2f} s "
           f"(target <= 10 s)  IoU {fit.iou:.4f}  mean vertex error {vmm:.1f} mm  "
           f"max phenotype error {err:.3f}")
+    numbers["dxa_fit_1450x600_1.5mm"] = {"seconds_best": sec, "target_s": 10, "iou": fit.iou,
+                                         "mean_vertex_error_mm": vmm, "max_phenotype_error": err,
+                                         "iterations": fit.metrics["iterations"]}
 
     pts, nrm = surface_samples(verts, model.faces, 8000)
     pfits = []
@@ -103,6 +111,9 @@ def main() -> None:
     vmm = float(np.linalg.norm(pfits[-1].vertices - verts, axis=1).mean())
     print(f"MRI skin fit (8000 points, 4 steps): {sec:.2f} s (target <= 30 s)  mean {m['mean_mm']:.2f} mm  "
           f"p95 {m['p95_mm']:.2f} mm  volume diff {m['volume_diff_pct']:+.2f} %  mean vertex error {vmm:.1f} mm")
+    numbers["mri_skin_fit_8000_points"] = {"seconds_best": sec, "target_s": 30, "mean_vertex_error_mm": vmm,
+                                           **scalars(m)}
+    write_result("body_model", numbers, settings=vars(args))
 
 
 if __name__ == "__main__":

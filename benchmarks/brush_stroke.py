@@ -22,6 +22,8 @@ from intus.engine.editing import Autosaver, SegmentEditor  # noqa: E402
 from intus.engine.geometry import Geometry  # noqa: E402
 from intus.engine.labels import LabelMap, LabelTable  # noqa: E402
 
+from _results import write_result  # noqa: E402
+
 SHAPE = (300, 512, 512)  # k, j, i
 SPACING = (0.9, 0.9, 2.0)  # mm along i, j, k
 
@@ -104,6 +106,7 @@ def main() -> None:
           f"{'undo B':>9s} {'bbox B':>10s} {'ratio':>6s} | end/undo/redo ms | autosave ms")
     worst_ratio = 0.0
     worst_p95 = 0.0
+    per_brush: dict[str, dict[str, float]] = {}
     for name, kw in kinds:
         for r in range(args.repeat):
             pts = _stroke_points(args.segments, float(rng.integers(40, 260)), rng)
@@ -115,12 +118,20 @@ def main() -> None:
             ratio = res["undo_bytes"] / max(res["box_bytes"], 1)
             worst_ratio = max(worst_ratio, ratio)
             worst_p95 = max(worst_p95, float(np.percentile(s, 95)))
+            row = per_brush.setdefault(name, {"p95_ms_max": 0.0, "median_ms_max": 0.0, "undo_over_box_max": 0.0})
+            row["p95_ms_max"] = max(row["p95_ms_max"], float(np.percentile(s, 95)))
+            row["median_ms_max"] = max(row["median_ms_max"], float(np.median(s)))
+            row["undo_over_box_max"] = max(row["undo_over_box_max"], ratio)
             print(f"{name if r == 0 else '':34s} {np.median(s):7.2f} {np.percentile(s, 95):7.2f} "
                   f"{s.max():7.2f}             | {res['undo_bytes']:9d} {res['box_bytes']:10d} {ratio:6.3f} | "
                   f"{res['end_ms']:5.1f}/{res['undo_ms']:5.1f}/{res['redo_ms']:5.1f}   | {save_ms:7.1f}")
     print(f"\nworst p95 per segment: {worst_p95:.2f} ms (target <= 16); "
           f"worst undo bytes / bbox bytes: {worst_ratio:.3f} (target <= 2)")
     saver.discard()
+    write_result("brush_stroke", {"shape_kji": SHAPE, "spacing_mm_ijk": SPACING, "per_brush": per_brush,
+                                  "worst_p95_ms_per_segment": worst_p95, "target_ms": 16,
+                                  "worst_undo_over_box": worst_ratio, "target_undo_over_box": 2},
+                 settings=vars(args))
 
 
 if __name__ == "__main__":

@@ -34,6 +34,8 @@ from intus.engine.image import Image  # noqa: E402
 from intus.engine.io import dicom  # noqa: E402
 from intus.engine.io.dicom_write import write_series  # noqa: E402
 
+from _results import write_result  # noqa: E402
+
 
 def make_series(folder: Path, shape: tuple[int, int, int]) -> list[Path]:
     """A CT-like int16 series (an ellipsoid body with noise), written once."""
@@ -148,6 +150,7 @@ def main(argv: list[str] | None = None) -> int:
               "intus_over_raw_floor": best["intus"] / best["raw_floor"]}
     if have_sitk:
         result["intus_over_simpleitk"] = best["intus"] / best["simpleitk"]
+    write_result("dicom_load", result, settings=vars(args))
     if args.json:
         print(json.dumps(result))
         return 0

@@ -32,6 +32,8 @@ from intus.engine.demo import simulate  # noqa: E402
 from intus.engine.fitting.run import fit_input  # noqa: E402
 from intus.engine.mesh import Mesh  # noqa: E402
 
+from _results import scalars, write_result  # noqa: E402
+
 
 def best(fn, repeat: int) -> tuple[float, object]:
     times, out = [], None
@@ -81,12 +83,14 @@ def main() -> None:
 
     sec, res = best(lambda: fit_input(demo.dxa, model=model), args.repeat)
     m = res.metrics  # type: ignore[attr-defined]
+    numbers: dict = {"dxa_fit": {"seconds_best": sec, "target_s": 10, **scalars(m)}}
     print(f"DXA fit, demo ({demo.dxa.soft.shape[1]}x{demo.dxa.soft.shape[2]} px at 3 mm, mask included): "
           f"{sec:.2f} s (target <= 10 s)  IoU {m['iou']:.4f}  outline {m['boundary_mm']:.2f} mm"
           f"{'  FLAGGED' if m['flagged'] else ''}")
 
     sec, res = best(lambda: fit_input(demo.mri, model=model, max_points=args.mri_points), args.repeat)
     m = res.metrics  # type: ignore[attr-defined]
+    numbers["mri_fit"] = {"seconds_best": sec, "target_s": 30, **scalars(m)}
     print(f"MRI fit, demo (3x3x6 mm, {m['points']} skin points, mask included): {sec:.2f} s (target <= 30 s)  "
           f"mean {m['mean_mm']:.2f} mm  p95 {m['p95_mm']:.2f} mm  volume diff {m['volume_diff_pct']:+.2f} %"
           f"{'  FLAGGED' if m['flagged'] else ''}")
@@ -110,6 +114,9 @@ def main() -> None:
           f"fit->scan {m['fit_to_scan_mean_mm']:.2f} / {m['fit_to_scan_p95_mm']:.2f} mm  registered "
           f"{m['registered_mean_mm']:.2f} mm  volume diff {m['volume_diff_pct']:+.2f} %  "
           f"mean vertex error {vmm:.2f} mm")
+    numbers["mesh_registration"] = {"seconds_best": sec, "target_vertices": len(tv), "mean_vertex_error_mm": vmm,
+                                    **scalars(m)}
+    write_result("fitting", numbers, settings=vars(args))
 
 
 if __name__ == "__main__":

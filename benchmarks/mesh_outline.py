@@ -24,6 +24,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from intus.engine.dxa import coronal_geometry  # noqa: E402
 from intus.engine.mesh_slicing import MeshSlicer, plane_segments, projected_outline  # noqa: E402
 
+from _results import write_result  # noqa: E402
+
 
 def body_like(subdivisions: int) -> tuple[np.ndarray, np.ndarray]:
     """An icosphere stretched to a body's extent (mm): 400 wide, 250 deep, 1700 tall."""
@@ -49,6 +51,7 @@ def main() -> None:
     a = ap.parse_args()
     v, f = body_like(a.subdivisions)
     print(f"mesh: {len(v)} vertices, {len(f)} triangles")
+    numbers: dict = {"vertices": len(v), "triangles": len(f), "axes": {}}
     for axis, name in enumerate("xyz"):
         values = np.arange(v[:, axis].min(), v[:, axis].max(), 2.0)
         t_index = best(lambda: MeshSlicer(v, f)._bucket_index(axis), a.repeat)
@@ -59,9 +62,13 @@ def main() -> None:
         t_brute = best(lambda: [plane_segments(v, f, axis, x) for x in some], 1) / len(some)
         print(f"axis {name}: index {t_index * 1e3:.1f} ms; cut {t_cut * 1e3:.3f} ms per slice "
               f"({len(values)} slices); brute force {t_brute * 1e3:.2f} ms per slice")
+        numbers["axes"][name] = {"index_ms": t_index * 1e3, "cut_ms_per_slice": t_cut * 1e3,
+                                 "brute_force_ms_per_slice": t_brute * 1e3, "slices": len(values)}
     g = coronal_geometry((1.0, 1.0), origin=(-300.0, 0.0, 1750.0))
     t_proj = best(lambda: projected_outline(v, f, g, (1800, 600)), a.repeat)
     print(f"projected outline on a 1800 x 600 DXA grid (1 mm): {t_proj * 1e3:.0f} ms")
+    numbers["projected_outline_ms_1800x600_1mm"] = t_proj * 1e3
+    write_result("mesh_outline", numbers, settings=vars(a))
 
 
 if __name__ == "__main__":

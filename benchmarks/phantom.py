@@ -23,9 +23,28 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from intus.engine.phantom.generate import deurenberg, simulate_phantom, write_phantom  # noqa: E402
 
+from _results import write_result  # noqa: E402
+
 #: progress messages that end a stage -> the stage's name
 STAGES = {"phenotype fitted": "fit", "tissues ready": "tissues", "bones placed": "bones",
           "on the table": "table", "MRI rendered": "MRI", "DXA rendered": "DXA"}
+
+
+def bone_fraction_inside_skin(tissues, spacing_mm=(2.0, 2.0, 4.0)) -> float:
+    """Volume fraction of the (free, unflattened) bones inside the skin, on a ``spacing_mm`` grid:
+    the measure of tests/engine/phantom/test_generate.py::test_true_skeleton_is_saved_and_inside_the_body."""
+    import numpy as np
+
+    from intus.engine.phantom.bones import merge_meshes
+    from intus.engine.phantom.generate import _bone_union
+    from intus.engine.phantom.voxelize import fractions, grid_for_bounds, intervals, sub_rays
+
+    body, bones = tissues.skin, merge_meshes(tissues.bones, "Bones")
+    g, shape = grid_for_bounds(body.vertices.min(0), body.vertices.max(0), spacing_mm)
+    xs, zs = sub_rays(g, shape, (1, 1))
+    fb = fractions(_bone_union([bones], xs, zs), g, shape, (1, 1))
+    fs = fractions(intervals(body.vertices, body.faces, xs, zs), g, shape, (1, 1))
+    return float(np.minimum(fb, fs).sum() / fb.sum())
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -37,7 +56,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"CPU cores visible: {os.cpu_count()}")
     with tempfile.TemporaryDirectory() as tmp:
         root = args.keep or Path(tmp)
-        totals = []
+        totals, subjects = [], []
         for i in range(args.count):
             marks: list[tuple[float, str]] = []
             t0 = time.perf_counter()
@@ -63,9 +82,17 @@ def main(argv: list[str] | None = None) -> int:
                   f"{deurenberg(s.bmi, s.age_years, s.sex):.1f} %; table volume change "
                   f"{data.mri_table['volume_change_percent']:+.3f} % (prone), "
                   f"{data.dxa_table['volume_change_percent']:+.3f} % (supine)")
+            inside = bone_fraction_inside_skin(data.tissues)
+            print(f"  bones inside the skin: {100 * inside:.1f} % of their volume (2 x 2 x 4 mm grid)")
+            subjects.append({"index": i, "sex": s.sex, "age_years": s.age_years, "bmi": s.bmi, "seconds": total,
+                             "simulate_s": t_sim, "body_fat_percent": data.composition["body_fat_percent"],
+                             "deurenberg_percent": deurenberg(s.bmi, s.age_years, s.sex),
+                             "bone_fraction_inside_skin": inside})
         steady = totals[1:] or totals
-        print(json.dumps({"seconds_per_subject": round(sum(steady) / len(steady), 2),
-                          "first_subject_s": round(totals[0], 2), "target_s": 60}))
+        summary = {"seconds_per_subject": round(sum(steady) / len(steady), 2),
+                   "first_subject_s": round(totals[0], 2), "target_s": 60}
+        print(json.dumps(summary))
+        write_result("phantom", {**summary, "subjects": subjects}, settings=vars(args))
         if args.keep:
             print(f"studies kept in {root}")
     return 0

@@ -74,6 +74,7 @@ def main(argv: list[str] | None = None) -> int:
             frames.append(rig(torch.as_tensor(q[None])).vertices[0].numpy())
         truth.append(q)
     moved = [COORDS.index(d) for d in MOTION]
+    numbers: dict = {"sequence": {}, "anny_bodies": {}}
     print("\n1. sequence of the rig's own poses "
           f"({args.frames} frames, {len(MOTION)} moving DOF, vertex correspondence + regressed joints)")
     for solver in solvers:
@@ -90,6 +91,11 @@ def main(argv: list[str] | None = None) -> int:
                   f"target <= 1 s: {verdict}), {np.mean([f.evaluations for f in fits[1:]]):.0f} evaluations, "
                   f"DOF error {err[1:].mean():.2f} deg, vertices mean {np.mean([f.mean_mm for f in fits[1:]]):.2f}"
                   f" / max {max(f.max_mm for f in fits[1:]):.1f} mm")
+        numbers["sequence"][solver] = {
+            "first_frame_s": float(times[0]), "warm_frame_mean_s": float(times[1:].mean()) if len(fits) > 1 else None,
+            "warm_frame_max_s": float(times[1:].max()) if len(fits) > 1 else None,
+            "dof_error_first_deg": float(err[0]), "dof_error_warm_mean_deg": float(err[1:].mean()) if len(fits) > 1 else None,
+            "vertex_mean_mm": float(np.mean([f.mean_mm for f in fits]))}
 
     # 2. Anny's own posed bodies
     rng = np.random.default_rng(0)
@@ -113,6 +119,12 @@ def main(argv: list[str] | None = None) -> int:
               f"{', '.join(f'{d:.2f}' for d in dists)}), max {max(f.max_mm for f in fits):.0f} mm; "
               f"{np.mean(secs):.2f} s per fit (max {max(secs):.2f}), energy "
               f"{np.mean([f.stages[-1]['energy'] for f in fits]):.3f}")
+        numbers["anny_bodies"][solver] = {"vertex_mean_mm": float(np.mean(dists)),
+                                          "vertex_max_mm": float(max(f.max_mm for f in fits)),
+                                          "seconds_per_fit_mean": float(np.mean(secs))}
+    from _results import write_result
+
+    write_result("skel_fit", numbers, settings=vars(args))
     return 0
 
 

@@ -9,7 +9,7 @@ least every ``LAZY_RENDER_MAX_MS`` during a long scroll, inside the same event l
 their cost is part of the steps during which they ran. Prints mean and p95 per orientation, the numpy compositing
 alone, and the time until every view has redrawn once. Target (DESIGN.md): 16 ms or less.
 ``--compare`` measures each orientation first without the views' contiguous slice copies
-(:mod:`app.render.slice_cache`, the former behaviour), then with them, back to back.
+(:mod:`app.model.render.slice_cache`, the former behaviour), then with them, back to back.
 """
 from __future__ import annotations
 
@@ -60,7 +60,7 @@ def main() -> int:
     ap.add_argument("--size", type=int, nargs=3, default=(300, 512, 512), metavar=("NZ", "NY", "NX"))
     ap.add_argument("--compare", action="store_true",
                     help="run every orientation twice in the same process: first without the "
-                         "contiguous slice copies (app.render.slice_cache; the baseline), then with them")
+                         "contiguous slice copies (app.model.render.slice_cache; the baseline), then with them")
     ap.add_argument("--repeat", type=int, default=1, help="measure each orientation (pair) this many times")
     args = ap.parse_args()
     from intus.app.main import NO_DISPLAY_MESSAGE, create_application, has_display
@@ -105,6 +105,7 @@ def main() -> int:
     print(f"  OpenGL: {_gl_renderer(win.axial)}; load average {os.getloadavg()[0]:.2f} on "
           f"{os.cpu_count()} CPUs")
     worst: dict[bool, float] = {}
+    rows: list[dict] = []
 
     def measure(view, tag: str) -> float:
         settle()
@@ -141,6 +142,9 @@ def main() -> int:
         print(f"  {view.orientation:9s} ({w}x{h} px, {tag}): slice change mean {a.mean():6.2f} ms  p95 "
               f"{np.percentile(a, 95):6.2f} ms | compose {c.mean():5.2f} ms + upload/render "
               f"{u.mean():5.2f} ms | all 4 views redrawn {f.mean():6.2f} ms")
+        rows.append({"view": view.orientation, "mode": tag, "pixels": [w, h], "mean_ms": float(a.mean()),
+                     "p95_ms": float(np.percentile(a, 95)), "compose_ms": float(c.mean()),
+                     "upload_render_ms": float(u.mean()), "all_views_redrawn_ms": float(f.mean())})
         return float(np.percentile(a, 95))
 
     def use_cache(on: bool) -> str:
@@ -154,7 +158,7 @@ def main() -> int:
             v.slice_cache.wait()
         return "slice copies" if on else "no slice copies"
 
-    import intus.app.render.slice_cache as sc_mod
+    import intus.app.model.render.slice_cache as sc_mod
 
     modes = [False, True] if args.compare else [True]
     for _ in range(args.repeat):
@@ -167,6 +171,13 @@ def main() -> int:
         label = (" with slice copies" if mode else " without slice copies") if args.compare else ""
         print(f"target 16 ms{label}: {'met' if w <= 16.0 else 'NOT met'} (worst p95 {w:.1f} ms)")
     print(f"  load average afterwards {os.getloadavg()[0]:.2f}")
+    from _results import write_result
+
+    write_result("slice_change", {"volume_kji": list(args.size), "opengl": _gl_renderer(win.axial),
+                                  "steps": rows, "target_ms": 16,
+                                  "worst_p95_ms": {("slice copies" if m else "no slice copies"): worst[m] for m in modes},
+                                  "load_average_after": round(os.getloadavg()[0], 2)},
+                 settings=vars(args))
     win.close()
     return 0
 

@@ -67,6 +67,13 @@ def main() -> int:
           f"heavy modules loaded: {runs[0]['heavy_modules'] or 'none'}")
     if path:
         print(f"study {path} on screen after {runs[-1]['opened_s']:.2f} s ({runs[-1]['open_state']})")
+    from _results import write_result
+
+    write_result("startup", {"shown_s": [r["shown_s"] for r in runs], "best_shown_s": best, "target_s": 3,
+                             "torch_imported": any(r["torch_imported"] for r in runs),
+                             "heavy_modules": runs[0]["heavy_modules"],
+                             **({"opened_s": runs[-1]["opened_s"], "open_state": runs[-1]["open_state"]} if path else {})},
+                 settings={"path": path})
     assert not any(r["torch_imported"] for r in runs), "torch must not be imported on the start-up path"
     return 0
 
