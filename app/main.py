@@ -62,3 +62,43 @@ def run_gui(path: str | None = None) -> int:
     app = create_application()
     win = create_main_window(path)  # noqa: F841  (kept alive by this frame)
     return int(app.exec())
+
+
+def smoke_gui(path: str, timeout_s: float = 120.0) -> int:
+    """Open ``path`` in the workbench, wait until it is shown, quit: 0 when it opened, 1 when
+    opening failed, 3 on timeout (``intus gui PATH --smoke-test``: packaging/smoke.sh checks a
+    built application with it)."""
+    if not has_display():
+        sys.stderr.write(NO_DISPLAY_MESSAGE)
+        return 2
+    from PySide6.QtCore import QTimer
+
+    from .main_window import MainWindow
+
+    app = create_application()
+    win = MainWindow()
+    win.show()
+    code = {"rc": 3}
+
+    def ended(handle) -> None:  # type: ignore[no-untyped-def]
+        if handle.state == "finished":
+            code["rc"] = 0
+            sys.stderr.write(f"intus gui: smoke test: opened {path}\n")
+        else:
+            code["rc"] = 1
+            sys.stderr.write(f"intus gui: smoke test: cannot open {path}: {handle.error}\n")
+        QTimer.singleShot(200, app.quit)  # let the document's layers render once
+
+    def start() -> None:
+        handle = win.open_path(path)
+        if handle is None:
+            code["rc"] = 1
+            app.quit()
+        else:
+            handle.ended.connect(ended)
+
+    QTimer.singleShot(0, start)
+    QTimer.singleShot(int(timeout_s * 1000), app.quit)
+    app.exec()
+    win.close()
+    return code["rc"]

@@ -14,18 +14,17 @@ from PySide6.QtWidgets import (QComboBox, QFileDialog, QGridLayout, QInputDialog
 from intus.engine.errors import InputError, IntusError, JobCancelled, ModelError
 from intus.engine.jobs import Job
 
-from .document import Document, available_inputs, build_document
+from .model.document import Document, build_document
 from .editor import segment_menu
 from .editor.controller import EditorController
 from .editor.tool_panel import SegmentEditorPanel
 from .fitting.menu import install_fitting
 from .jobs import JobHandle, JobRunner
-from .layers import ImageLayer, Layer, layers_from_result
+from .model.layers import ImageLayer, Layer, layers_from_result
 from .panels.layer_panel import LayerPanel
 from .panels.log_panel import LogPanel
 from .panels.stats_panel import StatsPanel
-from .skel_model import PREDICTOR as SKEL_PREDICTOR
-from .skel_model import SkelModelChoice
+from .predictors import PredictorDoor
 from .views.dxa_view import DXA_MODE_TITLES, DXA_MODES, DxaView
 from .views.slice_view import SliceView
 from .views.volume_view import VolumeView
@@ -136,13 +135,17 @@ class MainWindow(QMainWindow):
         self.layer_panel.current_changed.connect(lambda _l: self.stats_panel.schedule())
         self.act_open_labels = QAction("Open &label map…", self)
         self.act_open_labels.setToolTip("Open a label map into the current study (laid onto the image grid)")
-        self.act_open_labels.triggered.connect(lambda _c=False: self._guarded(self.editor.open_labelmap))
+        self.act_open_labels.triggered.connect(lambda _c=False: self._guarded(self.editor.files.open_labelmap))
         self.act_save_labels = QAction("&Save label map", self)
         self.act_save_labels.setShortcut(QKeySequence.Save)
-        self.act_save_labels.triggered.connect(lambda _c=False: self._guarded(self.editor.save))
+        self.act_save_labels.triggered.connect(lambda _c=False: self._guarded(self.editor.files.save))
         self.act_save_labels_as = QAction("Save label map &as…", self)
         self.act_save_labels_as.setShortcut(QKeySequence("Ctrl+Shift+S"))
-        self.act_save_labels_as.triggered.connect(lambda _c=False: self._guarded(self.editor.save_as))
+        self.act_save_labels_as.triggered.connect(lambda _c=False: self._guarded(self.editor.files.save_as))
+        self.act_deidentify_seg = QAction("De-identify DICOM-SEG", self)  # read by editor.files.save_to
+        self.act_deidentify_seg.setCheckable(True)
+        self.act_deidentify_seg.setToolTip("DICOM-SEG saves: replace the patient name, ID and accession "
+                                           "number copied from the source by pseudonyms; drop the birth date")
         for a in (self.act_open_labels, self.act_save_labels, self.act_save_labels_as):
             self.addAction(a)
         self._on_editor_state()
@@ -247,10 +250,8 @@ class MainWindow(QMainWindow):
         self.act_volume.toggled.connect(self.view3d.set_volume_rendering)
         self.act_slices3d = QAction("&Slices in 3-D", self, checkable=True, checked=True)
         self.act_slices3d.toggled.connect(self.view3d.set_show_slices)
-        # Predictors > SKEL model file… / Use Intus skeleton: the published SKEL pickle setting
-        self.skel_model = SkelModelChoice(self)
-        self.act_skel_model = self.skel_model.act_choose
-        self.act_skel_intus = self.skel_model.act_intus
+        # the Predictors menu, settings dialogs and input choices, from the predictors' declarations
+        self.predictor_door = PredictorDoor(self)
 
     def _build_menus_and_toolbar(self) -> None:
         mb = self.menuBar()
@@ -263,6 +264,7 @@ class MainWindow(QMainWindow):
         m.addAction(self.act_open_labels)
         m.addAction(self.act_save_labels)
         m.addAction(self.act_save_labels_as)
+        m.addAction(self.act_deidentify_seg)
         m.addSeparator()
         m.addAction(self.act_demo)
         m.addAction(self.act_phantom)
@@ -330,7 +332,7 @@ class MainWindow(QMainWindow):
         """Show ``doc`` (replacing what was open). Unsaved label maps that lie on one of its
         grids move over to it; for the others the user saves, discards or cancels
         (``False``: the open document stays)."""
-        carried = self.editor.release_document(doc)
+        carried = self.editor.files.release_document(doc)
         if carried is None:
             return False
         self.doc = doc
@@ -341,6 +343,7 @@ class MainWindow(QMainWindow):
         self.layer_panel.set_layers(doc.layers)
         if hasattr(self, "fit_panel"):
             self.fit_panel.set_document(doc)
+        self.predictor_door.picks.clear()  # input choices are per study
         has_volume = not doc.volume.empty or bool(doc.layers.of_kind("mesh"))
         has_dxa = not doc.dxa.empty
         self.tabs.setTabVisible(0, has_volume or not has_dxa)
@@ -351,7 +354,7 @@ class MainWindow(QMainWindow):
         st = doc.study
         self._title_base = "Intus" if st.is_empty else f"Intus — {st.name}"
         self.editor_panel.set_layers(doc.layers)
-        self.editor.adopt(carried)
+        self.editor.files.adopt(carried)
         self._update_title()
         if not st.is_empty:
             log.info("opened %s: %d image(s), %d label map(s), %d mesh(es)%s", st.name, len(st.images),
@@ -401,11 +404,12 @@ class MainWindow(QMainWindow):
             return self._scan_then_open(p)
         return self._start_load(p, series_uid)
 
-    def _start_load(self, p: Path, series_uid: str | None) -> JobHandle:
+    def _start_load(self, p: Path, series_uid: str | None, scanned: list | None = None) -> JobHandle:
+        """Open ``p`` in a job; ``scanned``: its DICOM series when already scanned."""
         def fn(progress, cancel):
             from intus.engine.io import open_path
 
-            st = open_path(p, series_uid=series_uid, progress=progress.sub(0.0, 0.8), cancel=cancel)
+            st = open_path(p, series_uid=series_uid, progress=progress.sub(0.0, 0.8), cancel=cancel, scanned=scanned)
             if st.is_empty:
                 raise InputError("nothing to show: no image, DXA scan or mesh found", p)
             return build_document(st, progress.sub(0.8, 1.0), cancel)
@@ -423,18 +427,21 @@ class MainWindow(QMainWindow):
                 from intus.engine.io import dicom
             except ImportError as e:
                 raise InputError(f"DICOM folders cannot be read in this installation ({e})", p) from e
-            return [s.summary() for s in dicom.scan(p, progress=progress, cancel=cancel)]
+            return dicom.scan(p, progress=progress, cancel=cancel)
 
         return self.run_job(Job(f"scan {p.name}", fn), lambda s: self._on_series(p, s), f"Cannot open {p.name}")
 
-    def _on_series(self, p: Path, summaries: list[dict[str, Any]]) -> None:
+    def _on_series(self, p: Path, series: list) -> None:
+        """Open the one series of a scanned folder, or the one the user chooses; the scan is
+        passed on (the folder is not read twice)."""
+        summaries = [s.summary() for s in series]
         if not summaries:
             self.report_error(f"Cannot open {p.name}", InputError("no DICOM series found", p))
             return
         choices = series_choices(summaries)
         uid = choices[0].get("uid") if len(choices) == 1 else self.choose_series(p, choices)
         if uid:
-            self._start_load(p, str(uid))
+            self._start_load(p, str(uid), scanned=series)
 
     def choose_series(self, folder: Path, summaries: list[dict[str, Any]]) -> str | None:
         """Ask which series to open (a modal dialog; tests replace this method)."""
@@ -499,73 +506,69 @@ class MainWindow(QMainWindow):
         return self._registry
 
     def fill_predictors_menu(self) -> None:
-        """List the registered predictors; those whose inputs the study lacks are disabled."""
-        m = self.predictors_menu
-        m.clear()
-        reg = self.registry
-        inputs = available_inputs(self.doc.study)
-        for name in reg.names():
-            pred = reg.get(name)
-            a = m.addAction(getattr(pred, "title", "") or name)
-            a.setData(name)
-            missing = [k for k in pred.inputs if k not in inputs]
-            a.setEnabled(not missing)
-            tip = f"needs {', '.join(missing)}" if missing else \
-                f"{name}: {', '.join(pred.inputs)} -> {', '.join(pred.outputs)}"
-            a.setToolTip(tip + (f" ({self.skel_model.describe()})" if name == SKEL_PREDICTOR else ""))
-            a.triggered.connect(lambda _c=False, n=name: self.run_predictor(n))
-        for name, err in getattr(reg, "errors", {}).items():
-            a = m.addAction(f"{name} (failed to load)")
-            a.setEnabled(False)
-            a.setToolTip(err)
-        if m.isEmpty():
-            m.addAction("(no predictors installed)").setEnabled(False)
-        if SKEL_PREDICTOR in reg.names():  # which skeleton the skel predictor runs
-            self.skel_model.sync()
-            m.addSeparator()
-            m.addAction(self.act_skel_model)
-            m.addAction(self.act_skel_intus)
+        """List the registered predictors (those whose inputs the study lacks disabled) and
+        their settings dialogs (:class:`app.predictors.PredictorDoor`)."""
+        self.predictor_door.fill_menu(self.predictors_menu, self.registry)
 
     def predictor_actions(self) -> dict[str, QAction]:
         self.fill_predictors_menu()
         return {a.data(): a for a in self.predictors_menu.actions() if a.data()}
 
     def run_predictor(self, name: str) -> JobHandle | None:
-        """Run predictor ``name`` on the open study as a job; its meshes / label maps /
-        images become layers. ``skel`` runs the published SKEL file set in Predictors > SKEL
-        model file… (:mod:`app.skel_model`) when there is one."""
-        try:  # the skel predictor also gets the published SKEL file of the settings, if any
-            inputs = {**available_inputs(self.doc.study), **self.skel_model.inputs_for(name)}
-            job = self.registry.job(name, inputs)
+        """Run predictor ``name`` on the open study as a job, with the inputs and settings of
+        its settings dialog (:class:`app.predictors.PredictorDoor`); its meshes / label maps
+        / images become layers. Bad settings or missing inputs: an error, nothing runs."""
+        door = self.predictor_door
+        try:
+            pred = self.registry.get(name)
+            job = self.registry.job(name, door.inputs(pred), door.values(pred))
         except IntusError as e:
             self.statusBar().showMessage(f"Cannot run {name}: {e}", 10000)
             self.report_error(f"Cannot run {name}", e)
+            door.changed.emit(name)
             return None
+
+        def produce(progress, cancel):
+            result = job.fn(progress, cancel)
+            return result, layers_from_result(result)
+
+        def added(result, layers) -> None:
+            others = [k for k, v in (result or {}).items() if not layers_from_result(v)] \
+                if isinstance(result, dict) else []
+            log.info("%s: %d layer(s) added%s", name, len(layers),
+                     f"; other outputs: {', '.join(others)}" if others else "")
+
+        return self.run_layer_job(job.name, produce, f"Predictor {name} failed", on_added=added)
+
+    def run_layer_job(self, name: str, produce: Callable[[Any, Any], tuple[Any, list[Layer]]], error_title: str,
+                      *, on_added: Callable[[Any, list[Layer]], None] | None = None,
+                      replace: Callable[[Layer], bool] | None = None) -> JobHandle:
+        """The one path from a job's result to layers: ``produce(progress, cancel) -> (result,
+        layers)`` runs in a job, the layers are prepared there (:meth:`Document.prepare`), then
+        on the GUI thread the layers ``replace`` selects are removed and the new ones added
+        (:meth:`add_layer`) and ``on_added(result, layers)`` runs. A result arriving after
+        its study was closed is dropped. The job's result is ``(result, [(layer, prepared)])``."""
         doc = self.doc
 
         def fn(progress, cancel):
-            result = job.fn(progress.sub(0.0, 0.95), cancel)
-            layers = layers_from_result(result)
-            prepared = []
-            for layer in layers:
-                cancel.raise_if_cancelled()
-                sc = doc.scene_of(layer)
-                prepared.append(sc.precompute(layer) if sc is not None and not sc.empty else None)
-            return result, list(zip(layers, prepared))
+            result, layers = produce(progress.sub(0.0, 0.95), cancel)
+            cancel.raise_if_cancelled()
+            return result, doc.prepare(list(layers), progress.sub(0.95, 1.0), cancel)
 
         def done(out) -> None:
             result, pairs = out
             if doc is not self.doc:
                 log.warning("%s finished after the study was closed; its results are dropped", name)
                 return
-            for layer, arr in pairs:
-                self.add_layer(layer, arr)
-            others = [k for k, v in (result or {}).items() if not layers_from_result(v)] \
-                if isinstance(result, dict) else []
-            log.info("%s: %d layer(s) added%s", name, len(pairs),
-                     f"; other outputs: {', '.join(others)}" if others else "")
+            if replace is not None:
+                for old in [layer for layer in doc.layers if replace(layer)]:
+                    doc.layers.remove(old)
+            for layer, prepared in pairs:
+                self.add_layer(layer, prepared)
+            if on_added is not None:
+                on_added(result, [layer for layer, _ in pairs])
 
-        return self.run_job(Job(job.name, fn), done, f"Predictor {name} failed")
+        return self.run_job(Job(name, fn), done, error_title)
 
     # -- jobs --------------------------------------------------------------------------------
     def run_job(self, job: Job, on_result: Callable[[Any], None] | None = None,
@@ -735,7 +738,7 @@ class MainWindow(QMainWindow):
 
     def offer_recovery(self) -> list:
         """Offer to restore the recovery files a crashed session left (see :meth:`ask_restore`)."""
-        return self.editor.offer_recovery()
+        return self.editor.files.offer_recovery()
 
     def ask_save_changes(self, sessions: list) -> str:
         """``"save"``, ``"discard"`` or ``"cancel"`` for label maps with unsaved edits (a
@@ -804,7 +807,7 @@ class MainWindow(QMainWindow):
             QTimer.singleShot(0, self.offer_recovery)
 
     def closeEvent(self, ev) -> None:
-        if not self._closing and not self.editor.confirm_close():
+        if not self._closing and not self.editor.files.confirm_close():
             ev.ignore()
             return
         self._closing = True

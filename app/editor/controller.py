@@ -13,7 +13,6 @@ the view.
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -24,11 +23,12 @@ from PySide6.QtGui import QAction, QKeySequence
 from intus.engine.errors import InputError
 from intus.engine.labels import Label, LabelMap, LabelTable
 
-from ..layers import ImageLayer, LabelLayer, Layer
-from ..render.compose import LabelPlane
-from ..scene import GridScene
+from ..model.layers import ImageLayer, LabelLayer, Layer
+from ..model.render.compose import LabelPlane
+from ..model.scene import GridScene
 from .brush_cursor import BrushCursor
 from .files import SessionFiles
+from .session import EditSession
 
 if TYPE_CHECKING:  # pragma: no cover - engine.editing (scipy) loads with the first session
     from intus.engine.editing import Autosaver, SegmentEditor
@@ -44,32 +44,7 @@ BRUSH_MIN_MM, BRUSH_MAX_MM = 0.2, 200.0
 PREVIEW_COLOR, PREVIEW_ALPHA = (255, 230, 0), 90
 
 
-@dataclass(eq=False)
-class EditSession:
-    """A label layer being edited: its scene, editor, the image it thresholds on, the file
-    it came from / was saved to, and the recovery file it was restored from."""
-
-    layer: LabelLayer
-    scene: GridScene
-    editor: "SegmentEditor"
-    image_layer: ImageLayer | None = None
-    path: Path | None = None
-    recovered_from: Path | None = None
-
-    @property
-    def modified(self) -> bool:
-        return self.editor.modified
-
-    @property
-    def labelmap(self) -> LabelMap:
-        return self.layer.labelmap
-
-    @property
-    def autosaver(self) -> "Autosaver | None":
-        return self.editor.autosaver
-
-
-class EditorController(SessionFiles, QObject):
+class EditorController(QObject):
     """Editing state of a main window (``window``): sessions, the active one, tool
     settings, actions with their shortcuts, autosave every ``autosave_s`` seconds into
     ``recovery_dir``.
@@ -100,6 +75,7 @@ class EditorController(SessionFiles, QObject):
         self._cursors: dict[int, BrushCursor] = {}
         self._stroke_view = None
         self._edit_view = None  # the view a stroke or fill happens in (redraws first)
+        self.files = SessionFiles(self)  # save / open / recovery / unsaved changes
         self._build_actions()
         self.autosave_timer = QTimer(self)
         self.autosave_timer.timeout.connect(self.autosave_now)
@@ -195,12 +171,12 @@ class EditorController(SessionFiles, QObject):
         saver = Autosaver(lm, self.recovery_dir, source_path=src)
         ed = SegmentEditor(lm, autosaver=saver)
         s = EditSession(layer, scene, ed)
-        self._set_image(s, self._image_for(scene, layer))
+        self.set_image(s, self.image_for(scene, layer))
         ed.add_listener(lambda box, s=s: self._on_edit(s, box))
         self.sessions[layer.uid] = s
         return s
 
-    def _image_for(self, scene: GridScene, layer: LabelLayer) -> ImageLayer | None:
+    def image_for(self, scene: GridScene, layer: LabelLayer) -> ImageLayer | None:
         """The image thresholds and statistics use: the window's current image when it lies
         on the label map's grid, else the top image layer of the scene on that grid."""
         cur = self.win.current_image_layer()
@@ -218,26 +194,26 @@ class EditorController(SessionFiles, QObject):
             return
         if layer in s.scene.members() and layer.array.shape == s.layer.array.shape and \
                 layer.geometry.isclose(s.layer.geometry):
-            self._set_image(s, layer)
+            self.set_image(s, layer)
             self._apply_settings()
             self._redraw_preview()
-            self._changed()
+            self.notify_changed()
 
-    def _set_image(self, s: EditSession, image: ImageLayer | None) -> None:
+    def set_image(self, s: EditSession, image: ImageLayer | None) -> None:
         s.image_layer = image
         s.editor.image = None if image is None else np.asarray(image.array)
 
     def activate(self, layer: LabelLayer | None) -> EditSession | None:
         """Make ``layer`` the label map being edited (``None``: none)."""
         if layer is None:
-            self._finish_stroke()
+            self.finish_stroke()
             self.active = None
             self.set_tool("navigate")
-            self._changed()
+            self.notify_changed()
             return None
         s = self.session_for(layer)
         if s is not self.active:
-            self._finish_stroke()
+            self.finish_stroke()
             self.active = s
             if s.layer.table.by_value(s.editor.active_value) is None and len(s.layer.table):
                 s.editor.active_value = next(iter(s.layer.table)).value
@@ -247,7 +223,7 @@ class EditorController(SessionFiles, QObject):
                         self.threshold == (0.0, 1.0):
                     self.threshold = (lo, hi)
             self._apply_settings()
-        self._changed()
+        self.notify_changed()
         return s
 
     def new_labelmap(self, table: str = "tissues", scene: GridScene | None = None,
@@ -282,12 +258,12 @@ class EditorController(SessionFiles, QObject):
 
     def drop_sessions(self) -> None:
         """Forget every session (the document is being replaced; files handled before)."""
-        self._finish_stroke()
+        self.finish_stroke()
         self.active = None
         self.sessions.clear()
         for c in self._cursors.values():
             c.actor.SetVisibility(False)
-        self._changed()
+        self.notify_changed()
 
     # -- labels ----------------------------------------------------------------------------------
     @property
@@ -297,7 +273,7 @@ class EditorController(SessionFiles, QObject):
     def set_active_value(self, value: int) -> None:
         if self.active is not None:
             self.active.editor.active_value = int(value)
-            self._changed()
+            self.notify_changed()
 
     def _set_table(self, s: EditSession, labels: list[Label]) -> None:
         tab = LabelTable(labels)
@@ -306,7 +282,7 @@ class EditorController(SessionFiles, QObject):
 
     def add_label(self, name: str | None = None, color: tuple[int, int, int] | None = None) -> Label:
         """Add a label to the active map's table (next free value) and select it."""
-        s = self._need_active()
+        s = self.need_active()
         used = {lab.value for lab in s.layer.table}
         value = next(v for v in range(1, 256) if v not in used)
         if color is None:
@@ -314,17 +290,17 @@ class EditorController(SessionFiles, QObject):
         lab = Label(value, name or f"label {value}", color)  # type: ignore[arg-type]
         self._set_table(s, list(s.layer.table) + [lab])
         s.editor.active_value = value
-        self._changed()
+        self.notify_changed()
         return lab
 
     def rename_label(self, value: int, name: str) -> None:
-        s = self._need_active()
+        s = self.need_active()
         name = name.strip()
         if not name:
             return
         labs = [Label(l.value, name, l.color) if l.value == value else l for l in s.layer.table]
         self._set_table(s, labs)
-        self._changed()
+        self.notify_changed()
 
     # -- tool settings ----------------------------------------------------------------------------
     def set_tool(self, tool: str) -> None:
@@ -333,7 +309,7 @@ class EditorController(SessionFiles, QObject):
         if tool != "navigate" and self.active is None:
             self.win.statusBar().showMessage("Choose or create a label map in the Segment Editor first", 4000)
             tool = "navigate"
-        self._finish_stroke()
+        self.finish_stroke()
         self.tool = tool
         for name, a in self.tool_actions.items():
             a.setChecked(name == tool)
@@ -341,7 +317,7 @@ class EditorController(SessionFiles, QObject):
             for c in self._cursors.values():
                 c.hide()
         self._redraw_preview()
-        self._changed()
+        self.notify_changed()
 
     def set_radius(self, radius_mm: float) -> None:
         self.radius_mm = float(np.clip(radius_mm, BRUSH_MIN_MM, BRUSH_MAX_MM))
@@ -349,7 +325,7 @@ class EditorController(SessionFiles, QObject):
         for c in self._cursors.values():
             if c.visible and c.center is not None:
                 c.show(*c.center, self.radius_mm, self.tool == "erase")
-        self._changed()
+        self.notify_changed()
 
     def scale_brush(self, factor: float) -> float:
         self.set_radius(self.radius_mm * factor)
@@ -358,16 +334,16 @@ class EditorController(SessionFiles, QObject):
     def set_sphere(self, on: bool) -> None:
         self.sphere = bool(on)
         self._apply_settings()
-        self._changed()
+        self.notify_changed()
 
     def set_fill_3d(self, on: bool) -> None:
         self.fill_3d = bool(on)
-        self._changed()
+        self.notify_changed()
 
     def set_overwrite(self, on: bool) -> None:
         self.overwrite = bool(on)
         self._apply_settings()
-        self._changed()
+        self.notify_changed()
 
     def set_threshold(self, on: bool | None = None, low: float | None = None, high: float | None = None,
                       preview: bool | None = None) -> None:
@@ -382,7 +358,7 @@ class EditorController(SessionFiles, QObject):
             self.preview = bool(preview)
         self._apply_settings()
         self._redraw_preview()
-        self._changed()
+        self.notify_changed()
 
     def _apply_settings(self) -> None:
         s = self.active
@@ -442,7 +418,7 @@ class EditorController(SessionFiles, QObject):
                 view.hovered.emit(view.hover_info(pos))
                 return True
             if t == QEvent.MouseButtonRelease and ev.button() == Qt.LeftButton:
-                self._finish_stroke()
+                self.finish_stroke()
                 return True
             return t != QEvent.MouseMove
         if not self._edits(view) or ev.modifiers() & Qt.ShiftModifier:
@@ -467,7 +443,7 @@ class EditorController(SessionFiles, QObject):
                 self._edit_view = None
             if box is None:
                 self.win.statusBar().showMessage("Fill: nothing to fill there", 3000)
-            self._changed()
+            self.notify_changed()
             return True
         if not s.layer.visible:
             s.layer.visible = True
@@ -475,13 +451,13 @@ class EditorController(SessionFiles, QObject):
         s.editor.begin_stroke(p, erase=self.tool == "erase")
         return True
 
-    def _finish_stroke(self) -> None:
+    def finish_stroke(self) -> None:
         if self._stroke_view is None:
             return
         self._stroke_view = self._edit_view = None
         if self.active is not None and self.active.editor.in_stroke:
             self.active.editor.end_stroke()
-        self._changed()
+        self.notify_changed()
 
     def _update_cursor(self, view, pos) -> None:
         cur = self.cursor_of(view)
@@ -496,7 +472,7 @@ class EditorController(SessionFiles, QObject):
         s.scene.data_changed(s.layer, box, origin=self._edit_view)
         if s.layer.modified != s.editor.modified:
             s.layer.modified = s.editor.modified
-            self._changed()
+            self.notify_changed()
         self.edited.emit(s, box)
 
     def _threshold_preview(self, view) -> LabelPlane | None:
@@ -519,19 +495,19 @@ class EditorController(SessionFiles, QObject):
                 v.redraw()
 
     # -- one-shot tools ---------------------------------------------------------------------------
-    def _need_active(self) -> EditSession:
+    def need_active(self) -> EditSession:
         if self.active is None:
             raise InputError("no label map is being edited: choose or create one in the Segment Editor")
         return self.active
 
     def _run(self, what: str, fn) -> Any:
-        s = self._need_active()
-        self._finish_stroke()
+        s = self.need_active()
+        self.finish_stroke()
         self._apply_settings()
         box = fn(s.editor)
         if box is None:
             self.win.statusBar().showMessage(f"{what}: nothing changed", 3000)
-        self._changed()
+        self.notify_changed()
         return box
 
     def remove_islands(self, *, keep_largest: bool = False, min_voxels: int = 0, all_labels: bool = False):
@@ -558,17 +534,17 @@ class EditorController(SessionFiles, QObject):
     def undo(self):
         if self.active is None:
             return None
-        self._finish_stroke()
+        self.finish_stroke()
         box = self.active.editor.undo()
-        self._changed()
+        self.notify_changed()
         return box
 
     def redo(self):
         if self.active is None:
             return None
-        self._finish_stroke()
+        self.finish_stroke()
         box = self.active.editor.redo()
-        self._changed()
+        self.notify_changed()
         return box
 
     def undo_text(self) -> str:
@@ -600,7 +576,7 @@ class EditorController(SessionFiles, QObject):
     def modified_sessions(self) -> list[EditSession]:
         return [s for s in self.sessions.values() if s.modified]
 
-    def _changed(self) -> None:
+    def notify_changed(self) -> None:
         self.act_undo.setText(self.undo_text())
         self.act_redo.setText(self.redo_text())
         self.act_undo.setEnabled(self.active is not None and self.active.editor.can_undo)

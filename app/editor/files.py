@@ -3,25 +3,29 @@ DICOM-SEG when the image came from DICOM; every write atomic, through
 :func:`engine.io.labels.write_labels_any`), Open label map (laid onto the image grid),
 crash recovery (offer, restore, discard) and the unsaved-changes prompt.
 
-A mixin of :class:`~app.editor.controller.EditorController`; the questions it asks go
-through the main window's ``ask_*`` methods (tests replace them).
+:class:`SessionFiles` is a collaborator of the editor controller (``controller.files``): it
+works on the controller's sessions through the few controller methods named in
+:class:`FilesHost`; the questions it asks go through the main window's ``ask_*`` methods
+(tests replace them).
 """
 from __future__ import annotations
 
 import logging
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Protocol
 
 from intus.engine.errors import InputError, IntusError
 from intus.engine.jobs import Job
 from intus.engine.labels import LabelMap
 
-from ..layers import LabelLayer
+from ..model.layers import LabelLayer
 
 if TYPE_CHECKING:  # pragma: no cover
     from intus.engine.editing import RecoveryInfo
 
-    from .controller import EditSession
+    from ..model.layers import ImageLayer
+    from ..model.scene import GridScene
+    from .session import EditSession
 
 log = logging.getLogger(__name__)
 
@@ -49,8 +53,44 @@ def with_suffix(path: Path, suffix: str) -> Path:
     return path.with_name(name + suffix)
 
 
+class FilesHost(Protocol):
+    """What :class:`SessionFiles` uses of the editor controller."""
+
+    win: Any
+    recovery_dir: Path
+    sessions: dict[int, "EditSession"]
+    active: "EditSession | None"
+
+    @property
+    def modified_sessions(self) -> list["EditSession"]: ...
+
+    def need_active(self) -> "EditSession": ...
+
+    def finish_stroke(self) -> None: ...
+
+    def drop_sessions(self) -> None: ...
+
+    def can_edit(self, layer: Any) -> str | None: ...
+
+    def session_for(self, layer: LabelLayer) -> "EditSession": ...
+
+    def activate(self, layer: LabelLayer | None) -> "EditSession | None": ...
+
+    def current_scene(self) -> "GridScene | None": ...
+
+    def image_for(self, scene: "GridScene", layer: LabelLayer) -> "ImageLayer | None": ...
+
+    def set_image(self, s: "EditSession", image: "ImageLayer | None") -> None: ...
+
+    def notify_changed(self) -> None: ...
+
+
 class SessionFiles:
-    """Save / open / recovery for the editor controller (see the module docstring)."""
+    """Save / open / recovery for the editor controller ``host`` (see the module docstring)."""
+
+    def __init__(self, host: FilesHost) -> None:
+        self.host = host
+        self.win = host.win
 
     # -- DICOM source ---------------------------------------------------------------------------
     def dicom_source(self, s: "EditSession") -> Path | None:
@@ -67,13 +107,13 @@ class SessionFiles:
     # -- saving ---------------------------------------------------------------------------------
     def save(self, s: "EditSession | None" = None, *, wait: bool = False) -> Any:
         """Save the session's label map to its file (Save As when it has none)."""
-        s = s or self._need_active()
+        s = s or self.host.need_active()
         if s.path is None or not self._writable(s, s.path):
             return self.save_as(s, wait=wait)
         return self.save_to(s, s.path, wait=wait)
 
     def save_as(self, s: "EditSession | None" = None, path: str | Path | None = None, *, wait: bool = False) -> Any:
-        s = s or self._need_active()
+        s = s or self.host.need_active()
         if path is None:
             path = self.win.ask_save_path(s, self.save_formats(s))
             if not path:
@@ -97,10 +137,12 @@ class SessionFiles:
                 "DICOM-SEG needs the source DICOM images: this image was not opened from DICOM", p))
             return None
         snap, rev = snapshot(s.labelmap), s.editor.revision
+        act = getattr(self.win, "act_deidentify_seg", None)  # File > De-identify DICOM-SEG
+        deidentify = bool(is_seg and act is not None and act.isChecked())
 
         def fn(progress, cancel):
             progress(0.0, f"writing {p.name}")
-            return write_labels_any(snap, p, source)
+            return write_labels_any(snap, p, source, deidentify=deidentify)
 
         if wait:
             try:
@@ -127,7 +169,7 @@ class SessionFiles:
             s.recovered_from = None
         log.info("saved %s to %s", s.layer.name, written)
         self.win.statusBar().showMessage(f"Saved {written.name}", 4000)
-        self._changed()
+        self.host.notify_changed()
 
     # -- opening --------------------------------------------------------------------------------
     def open_labelmap(self, path: str | Path | None = None, *, wait: bool = False) -> Any:
@@ -141,7 +183,7 @@ class SessionFiles:
             if not path:
                 return None
         p = Path(path)
-        scene = self.current_scene()
+        scene = self.host.current_scene()
         ref = None
         if scene is not None and not scene.empty:
             cur = self.win.current_image_layer()
@@ -165,7 +207,7 @@ class SessionFiles:
             lm.provenance.setdefault("source", str(p))
             layer = LabelLayer(lm, space=scene.space if scene is not None and not scene.empty else None)
             self.win.add_layer(layer)
-            s = self.activate(layer) if self.can_edit(layer) is None else None
+            s = self.host.activate(layer) if self.host.can_edit(layer) is None else None
             if s is not None:
                 s.path = p if how in ("same", "pasted") else None  # a resampled map is saved anew
             if how == "resampled":
@@ -183,12 +225,12 @@ class SessionFiles:
     # -- recovery -------------------------------------------------------------------------------
     def recoverable(self) -> list["RecoveryInfo"]:
         """Recovery files of sessions that are gone (their process ended)."""
-        d = Path(self.recovery_dir)
+        d = Path(self.host.recovery_dir)
         if not d.is_dir() or not any(p.name.endswith(RECOVERY_SUFFIX) for p in d.iterdir()):
             return []
         from intus.engine.editing import find_recovery
 
-        return [r for r in find_recovery(self.recovery_dir) if not r.owner_alive]
+        return [r for r in find_recovery(self.host.recovery_dir) if not r.owner_alive]
 
     def offer_recovery(self) -> list[LabelLayer]:
         """Ask whether to restore the recovery files found; returns the layers restored."""
@@ -220,14 +262,14 @@ class SessionFiles:
         lm = restore(info.path)
         layer = LabelLayer(lm)
         self.win.add_layer(layer)
-        s = self.session_for(layer)
+        s = self.host.session_for(layer)
         if s.autosaver is not None:
             s.autosaver.path = Path(info.path)
         s.recovered_from = Path(info.path)
         if info.source_path:
             s.path = Path(info.source_path)
         s.editor.mark_unsaved()
-        self.activate(layer)
+        self.host.activate(layer)
         log.info("restored %s from %s", layer.name, info.path)
         return layer
 
@@ -257,20 +299,20 @@ class SessionFiles:
     def confirm_close(self) -> bool:
         """Before the window closes: unsaved edits are saved or discarded, or the close is
         cancelled (``False``)."""
-        self._finish_stroke()
-        return self.resolve_unsaved(self.modified_sessions)
+        self.host.finish_stroke()
+        return self.resolve_unsaved(self.host.modified_sessions)
 
     def release_document(self, new_doc) -> list["EditSession"] | None:
         """Before ``new_doc`` replaces the open document: unsaved label maps that lie on
         one of its grids move over to it (returned, to :meth:`adopt`); the others are
         saved or discarded first. ``None``: the user cancelled."""
-        self._finish_stroke()
+        self.host.finish_stroke()
         carry, ask = [], []
-        for s in self.modified_sessions:
+        for s in self.host.modified_sessions:
             (carry if _fits(s.labelmap, new_doc) else ask).append(s)
         if not self.resolve_unsaved(ask):
             return None
-        self.drop_sessions()
+        self.host.drop_sessions()
         return carry
 
     def adopt(self, sessions: list["EditSession"]) -> None:
@@ -281,11 +323,11 @@ class SessionFiles:
             if scene is None or not scene.on_grid(s.layer):
                 continue
             s.scene = scene
-            self._set_image(s, self._image_for(scene, s.layer))
-            self.sessions[s.layer.uid] = s
-        if sessions and self.active is None and sessions[0].layer.uid in self.sessions:
-            self.activate(sessions[0].layer)
-        self._changed()
+            self.host.set_image(s, self.host.image_for(scene, s.layer))
+            self.host.sessions[s.layer.uid] = s
+        if sessions and self.host.active is None and sessions[0].layer.uid in self.host.sessions:
+            self.host.activate(sessions[0].layer)
+        self.host.notify_changed()
 
 
 def _fits(lm: LabelMap, doc) -> bool:

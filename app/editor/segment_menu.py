@@ -11,7 +11,7 @@ from typing import Any
 from intus.engine.errors import InputError, IntusError
 from intus.engine.jobs import Job
 
-from ..layers import LabelLayer, MeshLayer
+from ..model.layers import LabelLayer, MeshLayer
 from .files import snapshot
 
 log = logging.getLogger(__name__)
@@ -78,28 +78,17 @@ def run_segmentation(win, name: str, **params: Any):
         if not folder:
             return None
         params["model_folder"] = folder
-    doc = win.doc
-    job = segment_job(doc.study, name, **params)
+    job = segment_job(win.doc.study, name, **params)
 
-    def fn(progress, cancel):
-        lm = job.fn(progress.sub(0.0, 0.95), cancel)
-        layer = LabelLayer(lm)
-        scene = doc.scene_of(layer)
-        cancel.raise_if_cancelled()
-        progress(0.95, "preparing the layer")
-        prepared = scene.precompute(layer) if scene is not None and not scene.empty else None
-        return layer, prepared
+    def produce(progress, cancel):
+        lm = job.fn(progress, cancel)
+        return lm, [LabelLayer(lm)]
 
-    def done(out) -> None:
-        layer, prepared = out
-        if doc is not win.doc:
-            log.warning("%s finished after the study was closed; its result is dropped", name)
-            return
-        win.add_layer(layer, prepared)
-        win.layer_panel.select(layer)
-        log.info("%s: label map %s added", name, layer.name)
+    def added(_lm, layers) -> None:
+        win.layer_panel.select(layers[0])
+        log.info("%s: label map %s added", name, layers[0].name)
 
-    return win.run_job(Job(job.name, fn), done, f"Segmentation {name} failed")
+    return win.run_layer_job(job.name, produce, f"Segmentation {name} failed", on_added=added)
 
 
 def _active_labelmap(win):
@@ -135,23 +124,17 @@ def make_surfaces(win, smoothing: int | None = None, decimate: float | None = No
         opts["smoothing"] = int(smoothing)
     if decimate is not None:
         opts["decimate"] = float(decimate)
-    doc = win.doc
-
-    def fn(progress, cancel):
+    def produce(progress, cancel):
         progress(0.0, f"surfaces of {lm.name}")
         meshes = label_surfaces(lm, **opts)
-        cancel.raise_if_cancelled()
-        return meshes
-
-    def done(meshes) -> None:
-        if doc is not win.doc:
-            return
         for mesh in meshes:
             mesh.name = f"{lm.name}: {mesh.name}"
-            win.add_layer(MeshLayer(mesh))
+        return meshes, [MeshLayer(mesh) for mesh in meshes]
+
+    def added(meshes, _layers) -> None:
         log.info("surfaces of %s: %d mesh(es)", lm.name, len(meshes))
 
-    return win.run_job(Job(f"surfaces of {lm.name}", fn), done, "Cannot make surfaces")
+    return win.run_layer_job(f"surfaces of {lm.name}", produce, "Cannot make surfaces", on_added=added)
 
 
 def export_surfaces(win, folder: str | Path | None = None, fmt: str | None = None):

@@ -10,7 +10,7 @@ from PySide6.QtWidgets import (QCheckBox, QComboBox, QDockWidget, QDoubleSpinBox
                                QGroupBox, QHBoxLayout, QLabel, QListWidget, QListWidgetItem, QMenu,
                                QPushButton, QScrollArea, QSlider, QSpinBox, QToolButton, QVBoxLayout, QWidget)
 
-from ..layers import LabelLayer, LayerList
+from ..model.layers import LabelLayer, LayerList
 from ..panels.layer_panel import swatch
 from .controller import BRUSH_MAX_MM, BRUSH_MIN_MM, NEW_TABLES, EditorController
 

@@ -2,10 +2,10 @@
 its weights, run it as a job (status-bar progress, Cancel), read its metrics (a flagged fit
 in red with the reason) and parameters, re-run with changed weights.
 
-A finished fit is appended to ``study.fits``; its layers (:mod:`app.fitting.layers`: the body
+A finished fit is appended to ``study.fits``; its layers (:mod:`app.model.fitting.layers`: the body
 mesh, outlined on the slice views and semi-transparent in 3-D, and for a DXA fit the
 agreement map) replace those of the previous fit. The weights form is filled from
-:func:`app.fitting.weights.all_weight_specs` in a job the first time the dock is shown (it
+:func:`app.model.fitting.weights.all_weight_specs` in a job the first time the dock is shown (it
 imports torch).
 """
 from __future__ import annotations
@@ -21,8 +21,8 @@ from PySide6.QtWidgets import (QCheckBox, QComboBox, QDockWidget, QFormLayout, Q
 
 from intus.engine.jobs import Job
 
-from .layers import is_fit_layer
-from .weights import CHOICE_TEXT, WeightSpec, all_weight_specs, changed
+from ..model.fitting.layers import is_fit_layer
+from ..model.fitting.weights import CHOICE_TEXT, WeightSpec, all_weight_specs, changed
 
 log = logging.getLogger(__name__)
 
@@ -316,10 +316,10 @@ class FitPanel(QDockWidget):
             self.main.report_error("Cannot fit", InputError(str(e)))
             return None
         item = self.item_combo.currentText() if kind in ("mri", "mesh") else None
-        doc = self.main.doc
-        job = fit_study_job(doc.study, kind, item, weights)
+        job = fit_study_job(self.main.doc.study, kind, item, weights)
         self.status.setText(f"{job.name}…")
-        self.handle = self.main.run_job(job, lambda out: self._on_fitted(doc, out), f"{job.name} failed")
+        self.handle = self.main.run_layer_job(job.name, job.fn, f"{job.name} failed", replace=is_fit_layer,
+                                              on_added=lambda result, _layers: self._on_fitted(result))
         self.handle.progress.connect(self._on_progress)
         self.handle.ended.connect(self._on_ended)
         self.run_button.setEnabled(False)
@@ -344,19 +344,11 @@ class FitPanel(QDockWidget):
         elif handle.state == "failed":
             self.status.setText(f"failed: {handle.error}")
 
-    def _on_fitted(self, doc, out) -> None:
-        result, layers = out
-        if doc is not self.main.doc:
-            log.warning("the body fit finished after its study was closed; it is dropped")
-            return
-        doc.study.fits.append(result)
-        for old in [l for l in doc.layers if is_fit_layer(l)]:  # the previous fit's layers
-            doc.layers.remove(old)
-        for layer in layers:
-            doc.layers.append(layer)
-        tabs = getattr(self.main, "tabs", None)
-        if tabs is not None:
-            tabs.setTabVisible(0, True)  # the 3-D view shows the body
+    def _on_fitted(self, result) -> None:
+        """The fit's layers replaced the previous fit's (:meth:`MainWindow.run_layer_job`):
+        keep the fit in the study and show its numbers."""
+        self.main.doc.study.fits.append(result)
+        self.main.tabs.setTabVisible(0, True)  # the 3-D view shows the body
         m = result.metrics
         head = ", ".join(f"{k} {_fmt(m[k])}" for k in ("iou", "mean_mm", "p95_mm", "volume_diff_pct") if k in m)
         log.info("%s: %s%s", result.name, head, f" — flagged: {result.reason}" if result.flagged else "")

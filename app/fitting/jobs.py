@@ -8,7 +8,7 @@ from typing import Any
 from intus.engine.jobs import CancelToken, Job, Progress
 from intus.engine.study import Study
 
-from .layers import fit_layers
+from ..model.fitting.layers import fit_layers
 
 FIT_TITLES = {"dxa": "Fit the body to the DXA scan", "mri": "Fit the body to the MRI skin",
               "mesh": "Register the body model to the mesh"}
@@ -20,7 +20,7 @@ def fit_study_job(study: Study, kind: str | None = None, item: str | None = None
     ``item`` and ``weights``) after making sure the Anny cache exists
     (:func:`engine.body.cache.ensure_cache_job`: instant when built, else about a minute in a
     child process). Returns ``(BodyFitResult, layers)`` with the layers that show it
-    (:func:`app.fitting.layers.fit_layers`); ``study`` itself is not changed."""
+    (:func:`app.model.fitting.layers.fit_layers`); ``study`` itself is not changed."""
     weights = dict(weights or {})
 
     def run(progress: Progress, cancel: CancelToken) -> tuple[Any, list]:
@@ -50,7 +50,7 @@ def phantom_job(folder: str | Path, seed: int = 0, sex: str | None = None) -> Jo
     def run(progress: Progress, cancel: CancelToken) -> Any:
         from intus.engine.phantom import generate
 
-        from ..document import build_document
+        from ..model.document import build_document
 
         st = generate.make_phantom_study(out, seed=int(seed), sex=sex, progress=progress.sub(0.0, 0.9),
                                          cancel=cancel)

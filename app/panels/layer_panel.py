@@ -5,9 +5,9 @@ from __future__ import annotations
 from PySide6.QtCore import Qt, Signal
 from PySide6.QtGui import QColor, QIcon, QPixmap
 from PySide6.QtWidgets import (QColorDialog, QComboBox, QDockWidget, QHeaderView, QPushButton, QSlider,
-                               QTreeWidget, QTreeWidgetItem)
+                               QStyle, QTreeWidget, QTreeWidgetItem)
 
-from ..layers import COLORMAPS, ImageLayer, LabelLayer, Layer, LayerList, MeshLayer
+from ..model.layers import COLORMAPS, ImageLayer, LabelLayer, Layer, LayerList, MeshLayer
 
 _KIND_TEXT = {"image": "image", "labels": "labels", "mesh": "mesh"}
 
@@ -17,10 +17,22 @@ def row_text(layer: Layer) -> str:
     return layer.name + (" *" if getattr(layer, "modified", False) else "")
 
 
+def layer_warnings(layer: Layer) -> list[str]:
+    """What makes the layer's numbers doubtful, shown for as long as it holds: an image whose
+    file stated no pixel spacing (1 mm assumed, :mod:`engine.io.spacing`)."""
+    image = getattr(layer, "image", None)
+    if image is not None and getattr(image, "spacing_assumed", False):
+        return ["pixel spacing ASSUMED (1 mm): the file has no PixelSpacing, so sizes, areas, "
+                "volumes and fits in mm are unknown; the command line takes --spacing ROW_MM COL_MM"]
+    return []
+
+
 def layer_tooltip(layer: Layer) -> str:
-    """Name, kind and space; for label maps with provenance also the method, parameters,
-    version, time and warnings of what made them."""
+    """Name, kind and space, then the layer's warnings (:func:`layer_warnings`); for label
+    maps with provenance also the method, parameters, version, time and warnings of what
+    made them."""
     text = f"{layer.name} ({_KIND_TEXT.get(layer.kind, layer.kind)}, {layer.space})"
+    text = "\n".join([text] + [f"warning: {w}" for w in layer_warnings(layer)])
     prov = getattr(getattr(layer, "labelmap", None), "provenance", None) or {}
     if not isinstance(prov, dict) or not prov:
         return text
@@ -119,6 +131,8 @@ class LayerPanel(QDockWidget):
             item.setFlags(item.flags() | Qt.ItemIsUserCheckable)
             item.setCheckState(0, Qt.Checked if layer.visible else Qt.Unchecked)
             item.setToolTip(0, layer_tooltip(layer))
+            if layer_warnings(layer):
+                item.setIcon(0, self.style().standardIcon(QStyle.SP_MessageBoxWarning))
             self.tree.addTopLevelItem(item)
             self.items[layer.uid] = item
             slider = QSlider(Qt.Horizontal)

@@ -89,7 +89,7 @@ class StatsPanel(QDockWidget):
     # -- what to measure ------------------------------------------------------------------------
     def target(self):
         """(label layer, image layer or None): the map being edited, else the current layer."""
-        from ..layers import ImageLayer, LabelLayer
+        from ..model.layers import ImageLayer, LabelLayer
 
         ctl = getattr(self.win, "editor", None)
         if ctl is not None and ctl.active is not None:

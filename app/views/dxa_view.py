@@ -5,7 +5,7 @@ from __future__ import annotations
 
 from PySide6.QtWidgets import QHBoxLayout, QWidget
 
-from ..scene import GridScene
+from ..model.scene import GridScene
 from .slice_view import SliceView
 
 DXA_MODES = ("bone", "soft", "side")

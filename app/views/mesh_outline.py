@@ -29,7 +29,7 @@ from vtkmodules.vtkRenderingCore import vtkActor, vtkPolyDataMapper
 
 from intus.engine.mesh_slicing import MeshSlicer, polylines_to_segments, projected_outline
 
-from ..layers import Layer, LayerList, MeshLayer
+from ..model.layers import Layer, LayerList, MeshLayer
 
 log = logging.getLogger(__name__)
 

@@ -1,6 +1,6 @@
-"""A 2-D slice view (axial, coronal or sagittal) of a :class:`~app.scene.GridScene`.
+"""A 2-D slice view (axial, coronal or sagittal) of a :class:`~app.model.scene.GridScene`.
 
-Each slice is composed as RGBA in numpy (:mod:`app.render.compose`) into one reused buffer
+Each slice is composed as RGBA in numpy (:mod:`app.model.render.compose`) into one reused buffer
 that a ``vtkImageActor`` shows in a parallel-projection renderer; nothing VTK is
 re-allocated on a slice change. Only the view whose slice changed composes and renders at
 once; views that follow (their crosshair moved, or an edit made in another view touches
@@ -23,11 +23,11 @@ from vtkmodules.vtkFiltersSources import vtkLineSource
 from vtkmodules.vtkRenderingCore import (vtkActor, vtkImageActor, vtkPolyDataMapper, vtkRenderer,
                                          vtkTextActor)
 
-from ..layers import ImageLayer, Layer
-from ..render.compose import ImagePlane, LabelPlane, colormap_lut, compose
-from ..render.planes import EDGE_LETTERS, SLICE_AXIS, Plane
-from ..render.slice_cache import SliceCache
-from ..scene import GridScene
+from ..model.layers import ImageLayer, Layer
+from ..model.render.compose import ImagePlane, LabelPlane, colormap_lut, compose
+from ..model.render.planes import EDGE_LETTERS, SLICE_AXIS, Plane
+from ..model.render.slice_cache import SliceCache
+from ..model.scene import CursorMoved, DataChanged, GridScene, LayerChanged, ReferenceChanged, SceneEvent
 from .base import VtkView
 
 #: colour of each orientation (3D Slicer habit): its crosshair line in the other views
@@ -140,30 +140,29 @@ class SliceView(VtkView):
         self._update_overlay()
         self.request_render()
 
-    def _on_scene(self, what: str, layer: Layer | None) -> None:
-        if what == "reference":
+    def _on_scene(self, ev: SceneEvent) -> None:
+        if isinstance(ev, ReferenceChanged):
             self.slice_cache.drop()
             self._refresh_all()
             return
-        if layer is not None and self.scene is not None:
-            if what == "data":
-                self.slice_cache.edited(layer.uid, self.scene.last_box)
-            elif what == "layer" and self.scene.last_attribute == "data":
-                self.slice_cache.drop(layer.uid)  # replaced or resampled again
+        layer = getattr(ev, "layer", None)
+        if isinstance(ev, DataChanged):
+            self.slice_cache.edited(ev.layer.uid, ev.box)
+        elif isinstance(ev, LayerChanged) and ev.attribute == "data":
+            self.slice_cache.drop(ev.layer.uid)  # replaced or resampled again
         lazy = False
-        if what == "cursor":
+        if isinstance(ev, CursorMoved):
             if self.scene is not None and self.scene.slice_index(self.axis) != self.index:
                 self._recompose()  # this view's slice changed: it redraws at once
             else:
                 lazy = True  # only the crosshair moved: this view follows another one (coalesced)
-        elif what in ("data", "layer") and layer is not None and layer not in self.members():
+        elif isinstance(ev, (DataChanged, LayerChanged)) and layer not in self.members():
             return  # a layer this view does not draw
-        elif what == "data":
-            sc = self.scene
-            box = sc.last_box if sc is not None else None
+        elif isinstance(ev, DataChanged):
+            box = ev.box
             if box is not None and not box[self.axis][0] <= self.index < box[self.axis][1]:
                 return  # an edit away from this view's slice
-            if sc is not None and sc.last_origin is not None and sc.last_origin is not self:
+            if ev.origin is not None and ev.origin is not self:
                 self._compose_pending = True  # painted in another view: compose when rendering
                 self.request_render(lazy=True)
                 return

@@ -12,8 +12,8 @@ import vtkmodules.vtkRenderingFreeType  # noqa: F401
 from vtkmodules.vtkInteractionStyle import vtkInteractorStyleTrackballCamera
 from vtkmodules.vtkRenderingCore import vtkActor, vtkImageActor, vtkPolyDataMapper, vtkRenderer, vtkTextActor
 
-from ..layers import ImageLayer, Layer, LayerList, MeshLayer
-from ..scene import GridScene
+from ..model.layers import ImageLayer, Layer, LayerList, MeshLayer
+from ..model.scene import CursorMoved, DataChanged, GridScene, LayerChanged, LayersChanged, ReferenceChanged, SceneEvent
 from .base import LAZY_RENDER_3D_MAX_MS, LAZY_RENDER_3D_MS, VtkView
 from .vtk_utils import mesh_to_polydata, to_vtk_matrix
 
@@ -127,18 +127,18 @@ class VolumeView(VtkView):
             self._update_volume_tf()
         self.request_render()
 
-    def _on_scene(self, what: str, layer) -> None:
-        if what in ("cursor", "data"):  # the slice planes follow through their views' slice_changed
+    def _on_scene(self, ev: SceneEvent) -> None:
+        if isinstance(ev, (CursorMoved, DataChanged)):  # the slice planes follow through their views' slice_changed
             return
-        if what == "layer":  # a slice-layer attribute: the slice images change with their views
+        if isinstance(ev, LayerChanged):  # a slice-layer attribute: the slice images change with their views
             self.request_render(lazy=True)
             return
-        if what == "reference":
+        if isinstance(ev, ReferenceChanged):
             self._update_slices()
             if self.volume_rendering:
                 self._build_volume()
             self.reset_camera()
-        elif what in ("layers",) and self.volume_rendering and self.volume_layer is None:
+        elif isinstance(ev, LayersChanged) and self.volume_rendering and self.volume_layer is None:
             self._build_volume()
         self.request_render()
 

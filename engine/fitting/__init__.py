@@ -6,7 +6,10 @@
 * :mod:`.points` - shape, pose, volume and table compression to an MRI skin point cloud (HIT),
   and the shared symmetric point-to-plane energies and free-form tight fit;
 * :mod:`.mesh` - registration to any surface mesh (any topology), then free-form;
-* :mod:`.store` - fit folders on disk and :class:`~.store.BodyFitResult` over the three kinds;
+* :mod:`.base` - :class:`~.base.BodyFit` (what every fit is: kind, model, shape, pose,
+  placement, surface, flag) and the fit folder format;
+* :mod:`.store` - the registry over the kinds: :func:`~.store.load_fit` and
+  :class:`~.store.BodyFitResult`;
 * :mod:`.silhouette` - projection into DXA pixel geometry, rasterised silhouettes, IoU;
 * :mod:`.common` - the lying reference pose and the priors shared by the fits.
 

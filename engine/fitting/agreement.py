@@ -1,9 +1,9 @@
 """How a fitted body agrees with a DXA skin mask, as a label map for the viewer.
 
 The agreement of a body fitted to a DXA scan is the projected model silhouette against the
-skin mask M_S the fit used, pixel by pixel on the scan's grid: 1 model only, 2 mask only,
-3 both (0 neither), with the label table ``resources/labels/agreement.json``. Importing this
-module does not import torch.
+skin mask M_S the fit used (kept with the fit: :attr:`~engine.fitting.dxa.DxaFit.skin_mask`),
+pixel by pixel on the scan's grid: 1 model only, 2 mask only, 3 both (0 neither), with the
+label table ``resources/labels/agreement.json``. Importing this module does not import torch.
 """
 from __future__ import annotations
 
@@ -59,19 +59,27 @@ def agreement_array(vertices: NDArray, faces: NDArray, dxa: DxaScan, mask: NDArr
 def agreement_labelmap(result: "BodyFitResult", dxa: DxaScan, mask: NDArray | None = None,
                        study: Study | None = None, progress: Progress | None = None,
                        cancel: CancelToken | None = None) -> LabelMap:
-    """The agreement of a fitted body with the DXA skin mask (``mask``, default
-    :func:`dxa_skin_mask` as the fit found it) as a :class:`LabelMap` on the scan's grid with
-    the ``agreement`` table (model only / mask only / both) and the fit's IoU in the
-    provenance."""
-    source = ""
+    """The agreement of a fitted body with the DXA skin mask as a :class:`LabelMap` on the
+    scan's grid with the ``agreement`` table (model only / mask only / both), the fit's own
+    IoU and the IoU measured here in the provenance.
+
+    The mask is ``mask`` when given, else the one the fit used (``result.fit.skin_mask``, its
+    provenance ``result.source["mask"]``); only a fit saved before fits kept their mask falls
+    back to :func:`dxa_skin_mask` (the mask such a fit would find), and says so
+    (``provenance["source"]``)."""
+    source = str(result.source.get("mask", ""))
     if mask is None:
-        computed = str(result.source.get("mask", "")).startswith("dxa-osso")  # the fit did not use a study mask
-        mask, source = dxa_skin_mask(dxa, study, not computed, progress, cancel)
+        mask = getattr(result.fit, "skin_mask", None)
+    if mask is None:  # a fit saved without its mask
+        computed = source.startswith("dxa-osso")  # the fit did not use a study mask
+        mask, found = dxa_skin_mask(dxa, study, not computed, progress, cancel)
+        source = f"{found} (looked up again: the fit was saved without its mask)"
     mesh = result.mesh
     arr = agreement_array(mesh.vertices, mesh.faces, dxa, mask)
     both = int(np.count_nonzero(arr == BOTH))
     union = int(np.count_nonzero(arr))
     prov = {"method": "fit-agreement", "fit": result.name, "kind": result.kind,
+            "fit_iou": float(getattr(result.fit, "iou", float("nan"))),
             "measured": {"iou": both / union if union else 1.0,
                          "model_only_px": int(np.count_nonzero(arr == MODEL_ONLY)),
                          "mask_only_px": int(np.count_nonzero(arr == MASK_ONLY)), "both_px": both}}

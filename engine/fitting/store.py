@@ -1,158 +1,57 @@
-"""Fitted bodies on disk, and one small interface over the three kinds of fit.
+"""The registry over the fit kinds: :func:`load_fit` and :class:`BodyFitResult`.
 
-A fit folder holds (every file written atomically, ``fit.json`` last)::
+The fit folder format and the :class:`~engine.fitting.base.BodyFit` every fit is live in
+:mod:`.base`; this module knows the kinds (:class:`~engine.fitting.dxa.DxaFit`,
+:class:`~engine.fitting.points.PointFit`, :class:`~engine.fitting.mesh.MeshFit`, imported when
+a fit is loaded) and adds to a fit folder::
 
-    fit.json       parameters: kind, model, shape {name: value}, transform, translation_mm, ...
-    fit.npz        arrays: pose (J, 3), vertices (N, 3), joints (J, 3), faces (F, 3), ...
-    metrics.json   the fit's own metrics
-    body.ply       the fitted body (LPS mm); some fits add more meshes (``skin_tight.ply``)
-    result.json    written by :meth:`BodyFitResult.save`: input kind, name, source and the
-                   unified metrics (what ``intus fit --json`` prints)
+    result.json    written by :meth:`BodyFitResult.save`: input kind, name, source (what was
+                   fitted: the item, the skin mask's provenance...) and the unified metrics
+                   (what ``intus fit --json`` prints)
 
-:class:`BodyFitResult` wraps a :class:`~engine.fitting.dxa.DxaFit`,
-:class:`~engine.fitting.points.PointFit` or :class:`~engine.fitting.mesh.MeshFit` (their own
-``save``/``load`` write and read the folder) and gives ``kind``, JSON-able ``metrics``
-(``flagged`` + ``reason`` for every kind) and ``mesh``. This module imports neither torch
-nor the fit modules at import time (the study imports it); loading a fit does.
+:class:`BodyFitResult` wraps a fit and gives ``kind``, JSON-able ``metrics`` (``flagged`` +
+``reason`` for every kind) and ``mesh``. This module imports neither torch nor the fit
+modules at import time (the study imports it); loading a fit does.
 """
 from __future__ import annotations
 
 import json
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Protocol, runtime_checkable
+from typing import Any
 
-import numpy as np
-from numpy.typing import NDArray
-
-from ..atomic import write_text_atomic, write_with
+from ..atomic import write_text_atomic
 from ..errors import InputError
+from ..kinds import FIT_KINDS, canonical
 from ..mesh import Mesh
+from .base import FIT_JSON, FIT_NPZ, METRICS_JSON, BodyFit, fit_kind, read_fit_folder, write_fit_folder  # noqa: F401
 
-FIT_JSON = "fit.json"
-FIT_NPZ = "fit.npz"
-METRICS_JSON = "metrics.json"
 RESULT_JSON = "result.json"
 
-#: input kinds of :class:`BodyFitResult` and the ``fit.json`` kind of the fit behind each
-KINDS = {"dxa": "dxa", "mri": "points", "mesh": "mesh"}
+#: input kinds of :class:`BodyFitResult` (the fit's own kind)
+KINDS = FIT_KINDS
 
 
-# -- the fit folder (shared by DxaFit, PointFit and MeshFit) ------------------------------------
-
-def write_fit_folder(folder: str | Path, params: dict[str, Any], arrays: dict[str, NDArray],
-                     meshes: dict[str, Mesh], metrics: dict[str, Any]) -> Path:
-    """Write a fit folder: ``fit.npz`` (``arrays``), ``NAME`` for each mesh of ``meshes``
-    (``{"body.ply": mesh}``), ``metrics.json``, then ``fit.json`` (``params``). Atomic per file."""
-    from ..io.mesh import write_mesh
-
-    folder = Path(folder)
-    folder.mkdir(parents=True, exist_ok=True)
-
-    def npz(tmp: Path) -> None:
-        with open(tmp, "wb") as fh:
-            np.savez(fh, **arrays)
-
-    write_with(folder / FIT_NPZ, npz)
-    for name, mesh in meshes.items():
-        write_mesh(mesh, folder / name)
-    write_text_atomic(folder / METRICS_JSON, json.dumps(metrics, indent=2))
-    write_text_atomic(folder / FIT_JSON, json.dumps(params, indent=2))
-    return folder
-
-
-def base_params(fit: Any, kind: str) -> dict[str, Any]:
-    """The ``fit.json`` entries every body fit has (:class:`BodyFit`), under ``kind``."""
-    return {"kind": kind, "model": fit.model_name, "shape": fit.shape, "transform": fit.transform.to_dict(),
-            "translation_mm": fit.translation_mm.tolist(), "flagged": fit.flagged, "reason": fit.reason}
-
-
-def base_arrays(fit: Any) -> dict[str, NDArray]:
-    """The ``fit.npz`` arrays every body fit has: pose, vertices, joints, faces."""
-    return dict(pose=fit.pose, vertices=fit.vertices, joints=fit.joints, faces=fit.faces)
-
-
-def base_fields(params: dict[str, Any], arrays: dict[str, NDArray]) -> dict[str, Any]:
-    """Keyword arguments of a fit's constructor read back from :func:`base_params` /
-    :func:`base_arrays` (``flagged`` / ``reason`` are left to each kind)."""
-    from ..body.model import WorldTransform
-
-    return dict(model_name=params["model"], shape={k: float(v) for k, v in params["shape"].items()},
-                pose=arrays["pose"], translation_mm=np.asarray(params["translation_mm"], float),
-                transform=WorldTransform.from_dict(params["transform"]), vertices=arrays["vertices"],
-                joints=arrays["joints"], faces=arrays["faces"].astype(np.int64))
-
-
-def read_fit_folder(folder: str | Path, what: str) -> tuple[dict[str, Any], dict[str, NDArray], dict[str, Any]]:
-    """(params, arrays, metrics) of a fit folder; :class:`InputError` naming ``what`` (e.g.
-    "the DXA fit") and the folder when a file is missing or unreadable."""
-    folder = Path(folder)
-    try:
-        params = json.loads((folder / FIT_JSON).read_text())
-        metrics = json.loads((folder / METRICS_JSON).read_text())
-        with np.load(folder / FIT_NPZ, allow_pickle=False) as z:
-            arrays = {k: z[k] for k in z.files}
-    except (OSError, ValueError, KeyError) as exc:
-        raise InputError(f"cannot read {what} ({exc})", folder) from exc
-    return params, arrays, metrics
-
-
-def fit_kind(folder: str | Path) -> str:
-    """The ``fit.json`` kind (``dxa``, ``points``, ``mesh``) of a fit folder."""
-    p = Path(folder) / FIT_JSON
-    try:
-        return str(json.loads(p.read_text())["kind"])
-    except (OSError, ValueError, KeyError, TypeError) as exc:
-        raise InputError(f"not a body-fit folder ({exc})", Path(folder)) from exc
-
-
-def load_fit(folder: str | Path) -> Any:
+def load_fit(folder: str | Path) -> BodyFit:
     """The :class:`DxaFit`, :class:`PointFit` or :class:`MeshFit` saved in ``folder``."""
     kind = fit_kind(folder)
     if kind == "dxa":
         from .dxa import DxaFit
 
         return DxaFit.load(folder)
-    if kind == "points":
+    if kind == "mri":
         from .points import PointFit
 
         return PointFit.load(folder)
-    if kind == "mesh":
-        from .mesh import MeshFit
+    from .mesh import MeshFit
 
-        return MeshFit.load(folder)
-    raise InputError(f"unknown body-fit kind {kind!r} in fit.json", Path(folder))
-
-
-# -- one interface over the fits ----------------------------------------------------------------
-
-@runtime_checkable
-class BodyFit(Protocol):
-    """What every fit offers: the fitted model's parameters and surface (LPS mm), ``metrics``,
-    ``flagged`` / ``reason``, ``mesh()`` and ``save(folder)``."""
-
-    model_name: str
-    shape: dict[str, float]
-    pose: NDArray[np.float64]
-    translation_mm: NDArray[np.float64]
-    vertices: NDArray[np.float64]
-    joints: NDArray[np.float64]
-    faces: NDArray[np.int64]
-    flagged: bool
-    reason: str
-    metrics: dict[str, Any]
-
-    def mesh(self, name: str = ...) -> Mesh: ...
-
-    def save(self, folder: str | Path) -> None: ...
+    return MeshFit.load(folder)
 
 
 def _kind_of_fit(fit: Any) -> str:
-    name = type(fit).__name__
-    kinds = {"DxaFit": "dxa", "PointFit": "mri", "MeshFit": "mesh"}
-    if name not in kinds:
-        raise InputError(f"not a body fit: {name}")
-    return kinds[name]
+    if not isinstance(fit, BodyFit) or fit.kind not in KINDS:
+        raise InputError(f"not a body fit: {type(fit).__name__}")
+    return fit.kind
 
 
 #: headline metrics per kind, first in the unified dict (the rest follow as the fit has them)
@@ -173,13 +72,12 @@ class BodyFitResult:
     """
 
     kind: str
-    fit: Any
+    fit: BodyFit
     name: str = "body fit"
     source: dict[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
-        if self.kind not in KINDS:
-            raise InputError(f"unknown body-fit kind {self.kind!r}; known: {', '.join(KINDS)}")
+        self.kind = canonical(self.kind, KINDS)
 
     @classmethod
     def of(cls, fit: Any, name: str | None = None, source: dict[str, Any] | None = None) -> "BodyFitResult":
@@ -254,12 +152,10 @@ class BodyFitResult:
                 rec = json.loads((folder / RESULT_JSON).read_text())
             except (OSError, ValueError) as exc:
                 raise InputError(f"cannot read the body-fit record ({exc})", folder / RESULT_JSON) from exc
-        kind = rec.get("kind") or _kind_of_fit(fit)
-        if KINDS.get(kind) != fit_kind(folder):
-            raise InputError(f"result.json says {kind!r} but fit.json holds a {fit_kind(folder)!r} fit", folder)
-        res = cls.of(fit, rec.get("name"), rec.get("source"))
-        res.kind = kind
-        return res
+        kind = canonical(rec.get("kind") or fit.kind, KINDS)
+        if kind != fit.kind:
+            raise InputError(f"result.json says {kind!r} but fit.json holds a {fit.kind!r} fit", folder)
+        return cls.of(fit, rec.get("name"), rec.get("source"))
 
 
 def load_result(folder: str | Path) -> BodyFitResult:

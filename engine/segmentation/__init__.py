@@ -36,8 +36,8 @@ __all__ = [
 class SegmentationMethod:
     """A registered method: ``run(input, progress, cancel, params) -> LabelMap``.
 
-    ``input_kind`` is ``"dxa"`` (a :class:`DxaScan`), ``"volume"`` (a 3-D :class:`Image`)
-    or ``"image"`` (any :class:`Image`).
+    ``input_kind`` (:mod:`engine.kinds`) is ``"dxa"`` (a :class:`DxaScan`), ``"mri"`` (a 3-D
+    :class:`Image`) or ``"image"`` (any :class:`Image`).
     """
 
     name: str
@@ -83,7 +83,7 @@ METHODS: dict[str, SegmentationMethod] = {
     "dxa-osso": SegmentationMethod("dxa-osso", "DXA skin and bone masks (OSSO)", "dxa", _run_dxa,
                                    _DXA_PARAMS),
     "mri-classic": SegmentationMethod("mri-classic", "T1 MRI tissues: N4, fuzzy c-means, fascia split",
-                                      "volume", _run_mri, _MRI_PARAMS),
+                                      "mri", _run_mri, _MRI_PARAMS),
     "nnunet": SegmentationMethod("nnunet", "nnU-Net v2 model folder (optional nnunetv2)", "image",
                                  _run_nnunet, _NNUNET_PARAMS),
 }
@@ -125,7 +125,7 @@ def resolve_input(obj: Study | DxaScan | Image, method: str) -> DxaScan | Image:
                 raise InputError(f"study {obj.name!r} has no DXA scan for {method}")
             return obj.dxa
         vols = [im for im in obj.images if not im.is_2d]
-        if m.input_kind == "volume" and not vols:
+        if m.input_kind == "mri" and not vols:
             raise InputError(f"study {obj.name!r} has no 3-D volume for {method}")
         pick = vols or obj.images
         if not pick:
@@ -133,9 +133,9 @@ def resolve_input(obj: Study | DxaScan | Image, method: str) -> DxaScan | Image:
         return pick[0]
     if m.input_kind == "dxa" and not isinstance(obj, DxaScan):
         raise InputError(f"{method} needs a DXA scan (soft-tissue and bone images)")
-    if m.input_kind in ("volume", "image") and not isinstance(obj, Image):
+    if m.input_kind in ("mri", "image") and not isinstance(obj, Image):
         raise InputError(f"{method} needs an image volume, not a {type(obj).__name__}")
-    if m.input_kind == "volume" and obj.is_2d:  # type: ignore[union-attr]
+    if m.input_kind == "mri" and obj.is_2d:  # type: ignore[union-attr]
         raise InputError(f"{method} needs a 3-D volume; {obj.name!r} is 2-D")  # type: ignore[union-attr]
     return obj
 

@@ -122,7 +122,7 @@ def _module_window(qapp, tmp_path_factory):
 def window(_module_window, qtbot):
     """The module's main window, reset: empty document, default layout, private settings,
     an empty predictor registry, no notifications."""
-    from intus.app.document import Document
+    from intus.app.model.document import Document
     from intus.engine.predictors import Registry
 
     win = _module_window

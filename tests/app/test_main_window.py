@@ -256,11 +256,21 @@ def test_drop_opens_the_dropped_path_and_layout_keys(window, tmp_path, monkeypat
     assert window.act_reset.shortcut().toString() == "R"
 
 
+class Scanned:
+    """A scanned series as the window sees it (``summary()``)."""
+
+    def __init__(self, summary):
+        self._summary = summary
+
+    def summary(self):
+        return self._summary
+
+
 def test_several_dicom_series_ask_which_one(window, tmp_path, monkeypatch):
     started = []
-    monkeypatch.setattr(window, "_start_load", lambda p, uid: started.append((p, uid)))
+    monkeypatch.setattr(window, "_start_load", lambda p, uid, scanned=None: started.append((p, uid)))
     monkeypatch.setattr(window, "choose_series", lambda folder, s: s[1]["uid"])
-    summaries = [{"uid": "1.2.3", "number": 1, "files": 3}, {"uid": "1.2.4", "number": 2, "files": 9}]
+    summaries = [Scanned({"uid": "1.2.3", "number": 1, "files": 3}), Scanned({"uid": "1.2.4", "number": 2, "files": 9})]
     window._on_series(tmp_path, summaries)
     window._on_series(tmp_path, summaries[:1])
     assert started == [(tmp_path, "1.2.4"), (tmp_path, "1.2.3")]
@@ -268,8 +278,8 @@ def test_several_dicom_series_ask_which_one(window, tmp_path, monkeypatch):
     assert "no DICOM series" in window.notifications[-1][2]
     # a DXA pair (soft tissue + bone series) is one choice: opened without asking
     started.clear()
-    dxa = [{"uid": "9.1", "description": "DXA soft tissue", "is_dxa": True, "files": 1},
-           {"uid": "9.2", "description": "DXA bone", "is_dxa": True, "files": 1}]
+    dxa = [Scanned({"uid": "9.1", "description": "DXA soft tissue", "is_dxa": True, "files": 1}),
+           Scanned({"uid": "9.2", "description": "DXA bone", "is_dxa": True, "files": 1})]
     window._on_series(tmp_path, dxa)
     assert started == [(tmp_path, "9.1")]
     asked = []
@@ -277,6 +287,26 @@ def test_several_dicom_series_ask_which_one(window, tmp_path, monkeypatch):
     window._on_series(tmp_path, summaries + dxa)
     assert asked[0][-1]["description"] == "DXA scan (DXA soft tissue + DXA bone)"
     assert len(asked[0]) == 3 and started == [(tmp_path, "9.1")]  # cancelled: nothing opened
+
+
+def test_a_dicom_folder_opened_from_the_gui_is_scanned_once(window, tmp_path, qtbot, monkeypatch):
+    """The scan that lists the series for the choice is passed on to the load."""
+    from intus.engine.geometry import Geometry
+    from intus.engine.image import Image
+    from intus.engine.io import dicom
+    from intus.engine.io.dicom_write import write_series
+
+    g = Geometry(spacing=(1.0, 1.0, 2.0))
+    write_series(Image(np.zeros((3, 8, 8), np.int16), g), tmp_path, description="T1 AX", series_number=1)
+    write_series(Image(np.ones((5, 8, 8), np.int16) * 7, g), tmp_path, description="T2 AX", series_number=2)
+    scans = []
+    real_scan = dicom.scan
+    monkeypatch.setattr(dicom, "scan", lambda *a, **k: scans.append(a[0]) or real_scan(*a, **k))
+    monkeypatch.setattr(window, "choose_series", lambda folder, s: next(x["uid"] for x in s if x["description"] == "T1 AX"))
+    window.open_path(tmp_path)
+    qtbot.waitUntil(lambda: bool(window.doc.study.images) and not window.runner.busy, timeout=20000)
+    assert scans == [tmp_path]
+    assert window.doc.study.images[0].shape == (3, 8, 8)
 
 
 def test_generate_demo_runs_as_a_job_and_opens_the_study(window, tmp_path, qtbot, monkeypatch, volume_study):

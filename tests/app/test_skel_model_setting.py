@@ -1,5 +1,7 @@
-"""Predictors > SKEL model file…: choosing, checking, clearing the published SKEL pickle, and
-the skel predictor run from the app with it (a stand-in pickle of the real structure)."""
+"""The skel predictor's "SKEL model file" setting through the generic predictor door
+(Predictors > … settings…): choosing, checking, clearing the published SKEL pickle, and the
+skel predictor run from the app with it (a stand-in pickle of the real structure). Nothing
+here is special to skel in app/: the dialog is built from the predictor's declarations."""
 from __future__ import annotations
 
 from pathlib import Path
@@ -10,6 +12,9 @@ import pytest
 from intus.engine.predictors import Registry
 from intus.engine.study import Study
 from intus.plugins.skel import SkelPredictor
+from intus.plugins.skel.predictor import MODEL_FILE
+
+KEY = "predictors/skel/model_file"  # the QSettings key: predictor name / setting key
 
 def _standin_module():
     """tests/plugins/skel/skel_standin.py, loaded by path (test folders are separate packages)."""
@@ -32,16 +37,17 @@ def write_skel_pickle(path: Path, seed: int = 0, drop=()) -> Path:
 
 
 class SpySkel(SkelPredictor):
-    """The real skel predictor, recording its inputs; the Intus (Anny) path is not run."""
+    """The real skel predictor, recording its inputs and settings; the Intus (Anny) path is
+    not run."""
 
     def __init__(self) -> None:
         super().__init__()
         self.seen: list[dict] = []
 
-    def predict(self, inputs, progress, cancel):
-        self.seen.append(dict(inputs))
-        if "skel_model" in inputs:
-            return super().predict(inputs, progress, cancel)
+    def predict(self, inputs, settings, progress, cancel):
+        self.seen.append({"inputs": dict(inputs), "settings": dict(settings)})
+        if settings.get("model_file") is not None:
+            return super().predict(inputs, settings, progress, cancel)
         return {"bone_meshes": [], "model_file": None}
 
 
@@ -72,33 +78,43 @@ def dialog(monkeypatch):
     return state
 
 
+def settings_dialog(window):
+    """Predictors > Biomechanical skeleton … settings…, opened from the menu."""
+    window.predictor_actions()["skel/settings"].trigger()
+    dlg = window.predictor_door.dialogs["skel"]
+    assert dlg.isVisible()
+    return dlg
+
+
+def chosen(window):
+    return window.predictor_door.value(window.registry.get("skel"), MODEL_FILE)
+
+
 def choose(window, qtbot, dialog, path):
     dialog["answers"].append(path)
     n = len(window.runner.history)
-    window.act_skel_model.trigger()
+    settings_dialog(window).choose_buttons["model_file"].click()
     qtbot.waitUntil(lambda: len(window.runner.history) > n and not window.runner.busy, timeout=10000)
     qtbot.wait(1)
 
 
 def test_the_menu_shows_the_choice_and_a_valid_file_is_stored(skel_window, qtbot, dialog, tmp_path):
     w = skel_window
-    w.fill_predictors_menu()
-    acts = w.predictors_menu.actions()
-    assert w.act_skel_model in acts and w.act_skel_intus in acts
-    assert w.act_skel_intus.isChecked() and not w.act_skel_model.isChecked()
+    dlg = settings_dialog(w)
+    assert dlg.widgets["model_file"].text() == "Intus BSM skeleton" and not dlg.clear_buttons["model_file"].isEnabled()
     assert "Intus BSM" in w.predictor_actions()["skel"].toolTip()
     good = write_skel_pickle(tmp_path / "skel_male.pkl")
     choose(w, qtbot, dialog, good)
-    assert "*.pkl" in dialog["calls"][-1][2]
-    assert w.settings.value("predictors/skel_model") == str(good)
-    assert w.skel_model.path() == good
-    assert w.act_skel_model.isChecked() and not w.act_skel_intus.isChecked()
-    assert "skel_male.pkl" in w.act_skel_model.text() and str(good) in w.act_skel_model.statusTip()
-    assert "published SKEL skel_male.pkl" in w.predictor_actions()["skel"].toolTip()
+    assert "*.pkl" in dialog["calls"][-1][2] and dialog["calls"][-1][0] == "SKEL model file"
+    assert w.settings.value(KEY) == str(good)
+    assert chosen(w) == good
+    assert dlg.widgets["model_file"].text() == "skel_male.pkl" and dlg.clear_buttons["model_file"].isEnabled()
+    assert str(good) in dlg.widgets["model_file"].toolTip()
+    assert "SKEL model file: skel_male.pkl" in w.predictor_actions()["skel"].toolTip()
     assert not [n for n in w.notifications if n[0] == "error"]
     # cancelling the dialog changes nothing
-    w.act_skel_model.trigger()
-    assert w.skel_model.path() == good and w.act_skel_model.isChecked()
+    dlg.choose_buttons["model_file"].click()
+    assert chosen(w) == good and dlg.widgets["model_file"].text() == "skel_male.pkl"
 
 
 def test_a_bad_file_shows_an_error_naming_it_and_keeps_the_previous_choice(skel_window, qtbot, dialog, tmp_path):
@@ -108,18 +124,20 @@ def test_a_bad_file_shows_an_error_naming_it_and_keeps_the_previous_choice(skel_
     wrong = write_skel_pickle(tmp_path / "skel_female.pkl", drop=("skel_weights_rigid",))
     junk = tmp_path / "junk.pkl"
     junk.write_bytes(b"not a pickle")
+    dlg = w.predictor_door.dialogs["skel"]
     for bad, words in ((wrong, "skel_weights_rigid"), (junk, "cannot read"), (tmp_path / "gone.pkl", "not found")):
         w.notifications.clear()
         choose(w, qtbot, dialog, bad)
         level, title, message = w.notifications[-1]
         assert level == "error" and str(bad) in message and words in message, message
         assert any(b.isVisible() and str(bad) in b.text() for b in w._boxes)  # a non-modal box
-        assert w.settings.value("predictors/skel_model") == str(good)
-        assert w.act_skel_model.isChecked() and "skel_male.pkl" in w.act_skel_model.text()
+        assert w.settings.value(KEY) == str(good)
+        assert dlg.widgets["model_file"].text() == "skel_male.pkl"
     # no previous choice: it stays the Intus skeleton
-    w.skel_model.clear()
+    dlg.clear_buttons["model_file"].click()
+    assert chosen(w) is None and w.settings.value(KEY) is None
     choose(w, qtbot, dialog, junk)
-    assert w.skel_model.path() is None and w.act_skel_intus.isChecked() and not w.act_skel_model.isChecked()
+    assert chosen(w) is None and dlg.widgets["model_file"].text() == "Intus BSM skeleton"
 
 
 def test_running_skel_passes_the_file_draws_bones_and_clearing_restores_intus(skel_window, qtbot, dialog,
@@ -134,9 +152,9 @@ def test_running_skel_passes_the_file_draws_bones_and_clearing_restores_intus(sk
     bright_before = before[..., 0] > 110  # (the orientation marker)
     n_layers = len(w.doc.layers)
     handle = w.run_predictor("skel")
-    qtbot.waitUntil(lambda: handle.done, timeout=30000)
+    qtbot.waitUntil(lambda: handle.done, timeout=120000)  # ~35 s on 2 busy cores (SKEL surface fit)
     assert handle.state == "finished", w.notifications
-    assert spy.seen[-1]["skel_model"] == str(good) and "fitted_body" in spy.seen[-1]
+    assert spy.seen[-1]["settings"]["model_file"] == good and "fitted_body" in spy.seen[-1]["inputs"]
     result, pairs = handle.result
     assert result["model_file"] == str(good)
     qtbot.waitUntil(lambda: len(w.doc.layers) > n_layers, timeout=5000)
@@ -147,15 +165,14 @@ def test_running_skel_passes_the_file_draws_bones_and_clearing_restores_intus(sk
     px = ui.grab(w.view3d).astype(int)
     bone = (px[..., 0] > 110) & (px[..., 0] >= px[..., 2]) & ~bright_before  # ivory, not the blue-grey background
     assert bone.mean() > 0.002, bone.mean()  # the stand-in's tetrahedra, registered to the study's body
-    # clearing: the Intus skeleton again, no skel_model input
-    w.fill_predictors_menu()
-    w.act_skel_intus.trigger()
-    assert w.settings.value("predictors/skel_model") is None and w.skel_model.path() is None
-    assert w.act_skel_intus.isChecked() and not w.act_skel_model.isChecked()
-    assert w.act_skel_model.text() == "SKEL model file…"
+    # clearing: the Intus skeleton again, no model file
+    dlg = settings_dialog(w)
+    dlg.clear_buttons["model_file"].click()
+    assert w.settings.value(KEY) is None and chosen(w) is None
+    assert dlg.widgets["model_file"].text() == "Intus BSM skeleton"
     handle = w.run_predictor("skel")
     qtbot.waitUntil(lambda: handle.done, timeout=10000)
-    assert handle.state == "finished" and "skel_model" not in spy.seen[-1]
+    assert handle.state == "finished" and spy.seen[-1]["settings"]["model_file"] is None
 
 
 def test_a_vanished_file_is_a_clear_error_and_nothing_runs(skel_window, qtbot, dialog, tmp_path):
@@ -171,18 +188,19 @@ def test_a_vanished_file_is_a_clear_error_and_nothing_runs(skel_window, qtbot, d
     level, title, message = w.notifications[-1]
     assert level == "error" and "skel" in title and str(good) in message and "missing" in message
     assert "missing" in w.statusBar().currentMessage()
-    assert "(missing)" in w.act_skel_model.text()
-    assert w.skel_model.path() == good  # kept: the file may come back (a drive not mounted)
+    assert w.predictor_door.dialogs["skel"].widgets["model_file"].text() == "skel_male.pkl (missing)"
+    assert "(missing)" in w.predictor_actions()["skel"].toolTip()
+    assert chosen(w) == good  # kept: the file may come back (a drive not mounted)
 
 
 def test_without_body_models_the_app_says_how_to_install_it(skel_window, qtbot, dialog, tmp_path, monkeypatch):
-    import intus.app.skel_model as skel_model
+    import intus.plugins.skel.predictor as skel_predictor
 
-    monkeypatch.setattr(skel_model, "body_models_available", lambda: False)
+    monkeypatch.setattr(skel_predictor, "body_models_available", lambda: False)
     w = skel_window
     good = write_skel_pickle(tmp_path / "skel_female.pkl")
     choose(w, qtbot, dialog, good)
-    assert w.skel_model.path() == good  # the file is valid: kept for when body-models is there
+    assert chosen(w) == good  # the file is valid: kept for when body-models is there
     level, _, message = w.notifications[-1]
     assert level == "warning" and "pip install 'intus[skel-published]'" in message
     w.notifications.clear()

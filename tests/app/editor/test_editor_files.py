@@ -83,7 +83,7 @@ def test_save_in_each_format_reads_back_exactly_and_removes_the_recovery_file(ed
         if name != "edits.nii.gz":
             _paint(qtbot, win, voxels=(0, 3.0, 2.0), radius=2.0 + len(name) / 10)
             assert s.modified
-            assert win.editor.save_as(s, tmp_path / "out" / name, wait=True) == tmp_path / "out" / name
+            assert win.editor.files.save_as(s, tmp_path / "out" / name, wait=True) == tmp_path / "out" / name
             assert not s.modified
         back = read_labels_any(tmp_path / "out" / name)
         np.testing.assert_array_equal(back.array, layer.array)  # what was on screen when saved
@@ -93,7 +93,7 @@ def test_save_in_each_format_reads_back_exactly_and_removes_the_recovery_file(ed
     assert leftovers == []  # atomic writes leave no temporary files
     # Save (not As) now writes to the last file at once
     _paint(qtbot, win, voxels=(0, -4.0, -3.0), radius=1.5)
-    assert win.editor.save(s, wait=True) == tmp_path / "out" / "edits.seg.nrrd"
+    assert win.editor.files.save(s, wait=True) == tmp_path / "out" / "edits.seg.nrrd"
     np.testing.assert_array_equal(read_labels_any(tmp_path / "out" / "edits.seg.nrrd").array, layer.array)
 
 
@@ -118,7 +118,7 @@ def test_open_label_map_is_laid_onto_the_image_grid(ed, qtbot, tmp_path, monkeyp
     lab = np.zeros(shape, np.uint8)
     lab[3:7, 6:14, 4:12] = 1
     write_labels_any(LabelMap(lab, coarse, LabelTable.named("tissues"), name="coarse"), tmp_path / "coarse.nii.gz")
-    out = win.editor.open_labelmap(tmp_path / "coarse.nii.gz", wait=True)
+    out = win.editor.files.open_labelmap(tmp_path / "coarse.nii.gz", wait=True)
     assert out.array.shape == img.array.shape and out.geometry.isclose(g)
     kk, jj, ii = np.indices(img.array.shape)
     w = g.index_to_world(np.stack([ii, jj, kk], -1).reshape(-1, 3))
@@ -145,12 +145,20 @@ def test_dicom_seg_is_offered_and_written_when_the_image_came_from_dicom(window,
         layer = window.editor.new_labelmap("tissues")
         _paint(qtbot, window)
         s = window.editor.active
-        assert (("DICOM-SEG (*.dcm)", ".dcm") in window.editor.save_formats(s))
-        out = window.editor.save_as(s, tmp_path / "seg" / "edits.dcm", wait=True)
+        assert (("DICOM-SEG (*.dcm)", ".dcm") in window.editor.files.save_formats(s))
+        out = window.editor.files.save_as(s, tmp_path / "seg" / "edits.dcm", wait=True)
         assert out is not None and not s.modified
         back = read_labels_any(out, reference=window.doc.study.images[0])
         np.testing.assert_array_equal(back.array, layer.array)
+        import pydicom
+
+        assert pydicom.dcmread(out, stop_before_pixels=True).get("PatientIdentityRemoved") != "YES"
+        window.act_deidentify_seg.setChecked(True)  # File > De-identify DICOM-SEG
+        anon = pydicom.dcmread(window.editor.files.save_as(s, tmp_path / "seg" / "anon.dcm", wait=True),
+                               stop_before_pixels=True)
+        assert anon.PatientIdentityRemoved == "YES" and anon.PatientID != "ANON0000"
     finally:
+        window.act_deidentify_seg.setChecked(False)
         _cleanup(window)
 
 
@@ -266,7 +274,7 @@ def test_autosave_then_crash_then_the_next_start_restores_the_edits(qtbot, tmp_p
         assert s.layer.modified and s.modified and win.windowTitle().endswith(" *")
         assert s.recovered_from == found[0].path and s.autosaver.path == found[0].path
         assert "recovered_from" in s.labelmap.provenance
-        out = win.editor.save_as(s, tmp_path / "recovered.nii.gz", wait=True)
+        out = win.editor.files.save_as(s, tmp_path / "recovered.nii.gz", wait=True)
         np.testing.assert_array_equal(read_labels_any(out).array, painted)
         assert not s.modified and find_recovery(rec) == []  # saved: the recovery file is gone
     finally:

@@ -12,8 +12,8 @@ import time
 import numpy as np
 import pytest
 
-from intus.app.document import available_inputs, build_document
-from intus.app.fitting.layers import FIT_COLOR, FIT_OPACITY, FLAGGED_COLOR, is_fit_layer
+from intus.app.model.document import available_inputs, build_document
+from intus.app.model.fitting.layers import FIT_COLOR, FIT_OPACITY, FLAGGED_COLOR, is_fit_layer
 from intus.engine.jobs import Job
 from intus.engine.mesh import Mesh
 
@@ -39,7 +39,7 @@ def dxa_result(flagged=False, reason=""):
 
     v, f = box(*DXA_BOX)
     fit = DxaFit("anny", dict(SHAPE), np.zeros((1, 3)), np.zeros(3), WorldTransform(), v, np.zeros((1, 3)), f,
-                 0.31 if flagged else 0.93, flagged, reason, {"boundary_mm": 2.5, "seconds": 4.0})
+                 flagged, reason, {"boundary_mm": 2.5, "seconds": 4.0}, iou=0.31 if flagged else 0.93)
     return BodyFitResult.of(fit, source={"item": "DXA soft tissue", "mask": "study label map 'masks'"})
 
 
@@ -49,8 +49,9 @@ def mri_result():
     from intus.engine.fitting.store import BodyFitResult
 
     v, f = box((5.0, 0.0, -10.0), (30.0, 20.0, 15.0))  # inside the conftest volume
-    fit = PointFit("anny", dict(SHAPE), np.zeros((1, 3)), np.zeros(3), WorldTransform(), v, v.copy(),
-                   np.zeros((1, 3)), f, {"mean_mm": 3.2, "p95_mm": 8.0, "volume_diff_pct": 1.5})
+    fit = PointFit("anny", dict(SHAPE), np.zeros((1, 3)), np.zeros(3), WorldTransform(), v,
+                   np.zeros((1, 3)), f, metrics={"mean_mm": 3.2, "p95_mm": 8.0, "volume_diff_pct": 1.5},
+                   tight_vertices=v.copy())
     return BodyFitResult.of(fit, source={"item": "MRI", "mask": "threshold"})
 
 

@@ -1,6 +1,6 @@
 from PySide6.QtCore import Qt
 
-from intus.app.layers import ImageLayer, LabelLayer, LayerList, MeshLayer
+from intus.app.model.layers import ImageLayer, LabelLayer, LayerList, MeshLayer
 from intus.app.panels.layer_panel import LayerPanel
 
 

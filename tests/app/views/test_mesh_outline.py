@@ -4,8 +4,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from intus.app.layers import ImageLayer, LayerList, MeshLayer, dxa_layers
-from intus.app.scene import GridScene
+from intus.app.model.layers import ImageLayer, LayerList, MeshLayer, dxa_layers
+from intus.app.model.scene import GridScene
 from intus.app.views.dxa_view import DxaView
 from intus.app.views.mesh_outline import MeshOutlines, attach_mesh_outlines
 from intus.app.views.slice_view import SliceView
@@ -169,7 +169,7 @@ def test_the_dxa_view_shows_the_projected_box_outline(qtbot, dxa_study, ui):
 def test_outlines_default_on_for_bones_and_fits_and_toggle_in_the_layer_panel(window, volume_study, qtbot, ui):
     from PySide6.QtCore import Qt
 
-    from intus.app.layers import layers_from_result
+    from intus.app.model.layers import layers_from_result
 
     m = box((5.0, 0.0, -10.0), (30.0, 20.0, 15.0), name="femur_r")
     assert [l.outline for l in layers_from_result({"bone_meshes": [m], "skin": m})] == [True, False]

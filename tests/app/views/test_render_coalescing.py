@@ -104,7 +104,7 @@ def test_an_edit_recomposes_just_its_box_and_matches_a_full_compose(window, volu
         assert (partial != before).any()  # the edit shows
         view._recompose()
         np.testing.assert_array_equal(partial, view._rgba)  # exactly what a full compose gives
-        rows, cols = view.plane.rect(sc.last_box)
+        rows, cols = view.plane.rect(sc.box_to_canonical(box))
         outside = np.ones(before.shape[:2], bool)
         outside[rows, cols] = False
         np.testing.assert_array_equal(partial[outside], before[outside])  # nothing else touched

@@ -3,8 +3,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from intus.app.layers import ImageLayer, LabelLayer, LayerList
-from intus.app.scene import GridScene
+from intus.app.model.layers import ImageLayer, LabelLayer, LayerList
+from intus.app.model.scene import GridScene
 from intus.app.views.slice_view import SliceView
 
 
@@ -48,7 +48,7 @@ def test_slice_changes_reuse_the_vtk_buffer_and_renders_coalesce(qtbot, volume_s
 
 def _composed_from_volume(view, scene, layers):
     """The RGBA the view should hold, composed from slices of the volumes themselves."""
-    from intus.app.render.compose import ImagePlane, LabelPlane, colormap_lut, compose
+    from intus.app.model.render.compose import ImagePlane, LabelPlane, colormap_lut, compose
 
     pl = scene.plane(view.orientation)
     img, lab = layers

@@ -25,7 +25,7 @@ def box_dxa_fit(v, f):
     from intus.engine.fitting.store import BodyFitResult
 
     fit = DxaFit("anny", {"height": 0.5}, np.zeros((1, 3)), np.zeros(3), WorldTransform(), v,
-                 np.zeros((1, 3)), f, 0.0, False, "", {"boundary_mm": 0.0})
+                 np.zeros((1, 3)), f, False, "", {"boundary_mm": 0.0}, iou=0.0)
     return BodyFitResult.of(fit, source={"mask": "study label map 'masks'"})
 
 
@@ -77,3 +77,49 @@ def test_the_skin_mask_comes_from_the_study_or_is_computed():
     res.source["mask"] = "dxa-osso (computed)"
     lab = agreement_labelmap(res, dxa, study=st)
     assert np.array_equal(lab.array[0] >= 2, computed) and lab.provenance["source"].startswith("dxa-osso")
+
+
+def test_the_map_uses_the_mask_the_fit_kept_saved_with_it(tmp_path):
+    """A fit keeps its skin mask and IoU (also in its folder): the agreement map reads them,
+    whatever label maps the study has now; no mask is looked up or computed again."""
+    from intus.engine.fitting.store import BodyFitResult
+
+    dxa = scan()
+    used = np.zeros((50, 40), bool)
+    used[20:40, 10:30] = True
+    v, f = box_mesh((-21.0, -50.0, 10.0), (0.0, 50.0, 45.0))
+    res = box_dxa_fit(v, f)
+    res.fit.skin_mask, res.fit.iou = used, 0.42
+    res.save(tmp_path / "fit")
+    back = BodyFitResult.load(tmp_path / "fit")
+    assert np.array_equal(back.fit.skin_mask, used) and back.fit.iou == 0.42 and back.kind == "dxa"
+    other = np.zeros((1, 50, 40), np.uint8)
+    other[0, 5:15, 5:15] = 1  # a Body label map the fit never saw
+    st = Study(dxa=dxa)
+    st.labels.append(LabelMap(other, dxa.geometry, LabelTable.named("dxa"), name="later masks"))
+    lab = agreement_labelmap(back, dxa, study=st)
+    assert np.array_equal(lab.array[0] >= 2, used)
+    assert lab.provenance["fit_iou"] == 0.42 and lab.provenance["source"] == "study label map 'masks'"
+
+
+def test_old_fit_folders_read_in_the_one_vocabulary(tmp_path):
+    """Fit folders written before the kinds were unified (an MRI fit's fit.json said
+    ``points``) load as kind ``mri``; new ones say ``mri``."""
+    import json
+
+    from intus.engine.body.model import WorldTransform
+    from intus.engine.fitting.points import PointFit
+    from intus.engine.fitting.store import BodyFitResult, load_fit
+
+    v, f = box_mesh((0.0, 0.0, 0.0), (10.0, 20.0, 30.0))
+    fit = PointFit("anny", {"height": 0.5}, np.zeros((1, 3)), np.zeros(3), WorldTransform(), v, np.zeros((1, 3)), f,
+                   metrics={"mean_mm": 1.0, "p95_mm": 2.0}, tight_vertices=v + 1.0)
+    BodyFitResult.of(fit).save(tmp_path / "new")
+    assert json.loads((tmp_path / "new" / "fit.json").read_text())["kind"] == "mri"
+    params = json.loads((tmp_path / "new" / "fit.json").read_text())
+    params["kind"] = "points"
+    (tmp_path / "new" / "fit.json").write_text(json.dumps(params))
+    old = load_fit(tmp_path / "new")
+    assert isinstance(old, PointFit) and old.kind == "mri"
+    np.testing.assert_allclose(old.compression_mm, 1.0)
+    assert BodyFitResult.load(tmp_path / "new").kind == "mri"

@@ -50,6 +50,7 @@ def test_the_demo_dxa_fit_reaches_the_iou_floor(demo, dxa_fit, anny):
     skin = dxa_masks(demo.dxa).array[0] >= 1
     sil = silhouette(res.mesh.vertices, res.mesh.faces, demo.dxa.geometry, skin.shape)
     assert iou(sil, skin) == pytest.approx(m["iou"], abs=1e-12)
+    assert np.array_equal(res.fit.skin_mask, skin)  # the fit keeps the mask it used
     assert iou(sil, demo.dxa_masks.array[0] >= 1) > 0.85  # and against the phantom's true outline
     assert isinstance(res.mesh, Mesh) and res.mesh.vertices.shape == (anny.num_vertices, 3)
     json.dumps(m, allow_nan=False)
@@ -106,6 +107,7 @@ def test_fits_save_and_reload_identically(dxa_fit, mri_fit, tmp_path):
         record = json.loads((out / "result.json").read_text())
         assert record["metrics"] == res.metrics and record["kind"] == res.kind
         assert type(load_fit(out)) is type(res.fit)
+    assert np.array_equal(BodyFitResult.load(tmp_path / "dxa").fit.skin_mask, dxa_fit.fit.skin_mask)
     assert np.array_equal(BodyFitResult.load(tmp_path / "mri").fit.compression_mm, mri_fit.fit.compression_mm)
     with pytest.raises(InputError, match="body-fit"):
         BodyFitResult.load(tmp_path / "nothing")

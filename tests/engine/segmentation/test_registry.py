@@ -21,7 +21,7 @@ def legs():
 
 def test_methods_registered():
     assert set(METHODS) == {"dxa-osso", "mri-classic", "nnunet"}
-    assert METHODS["dxa-osso"].input_kind == "dxa" and METHODS["mri-classic"].input_kind == "volume"
+    assert METHODS["dxa-osso"].input_kind == "dxa" and METHODS["mri-classic"].input_kind == "mri"
     assert "bone_percent" in METHODS["dxa-osso"].parameters
     assert "skin_mm" in METHODS["mri-classic"].parameters
     assert "model_folder" in METHODS["nnunet"].parameters

@@ -30,8 +30,9 @@ def fit_layers(result: Any, study: Study | None = None, progress: Progress | Non
                cancel: CancelToken | None = None) -> list[Layer]:
     """A :class:`MeshLayer` of the fitted body (opacity :data:`FIT_OPACITY`, outlined) and, for
     a DXA fit of a study with a DXA scan, a :class:`LabelLayer` of its agreement map (model
-    only / mask only / both; :func:`engine.fitting.agreement.agreement_labelmap`). Heavy
-    for DXA fits (rasterising, maybe the skin mask): run in a job."""
+    only / mask only / both, against the skin mask the fit kept;
+    :func:`engine.fitting.agreement.agreement_labelmap`). Heavy for DXA fits (rasterising):
+    run in a job."""
     progress = progress or no_progress()
     cancel = cancel or CancelToken()
     mesh = result.mesh

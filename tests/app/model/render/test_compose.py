@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from intus.app.render.compose import ImagePlane, LabelPlane, colormap_lut, compose, window_to_index
+from intus.app.model.render.compose import ImagePlane, LabelPlane, colormap_lut, compose, window_to_index
 
 
 def test_colormaps_span_black_to_white_and_are_monotonic_in_gray():

@@ -28,7 +28,7 @@ log = logging.getLogger(__name__)
 _MISSING = object()
 _uids = itertools.count(1)
 
-#: colour maps offered for image layers (see :func:`app.render.compose.colormap_lut`)
+#: colour maps offered for image layers (see :func:`app.model.render.compose.colormap_lut`)
 COLORMAPS = ("gray", "inverted", "hot", "bone", "jet", "viridis")
 
 

@@ -1,6 +1,6 @@
 import numpy as np
 
-from intus.app.document import available_inputs, build_document
+from intus.app.model.document import available_inputs, build_document
 from intus.engine.geometry import Geometry
 from intus.engine.jobs import Progress
 from intus.engine.labels import LabelMap, LabelTable

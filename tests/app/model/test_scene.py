@@ -1,7 +1,7 @@
 import numpy as np
 
-from intus.app.layers import ImageLayer, LabelLayer, LayerList
-from intus.app.scene import GridScene
+from intus.app.model.layers import ImageLayer, LabelLayer, LayerList
+from intus.app.model.scene import CursorMoved, DataChanged, GridScene, LayerChanged, LayersChanged
 from intus.engine.geometry import Geometry
 from intus.engine.image import Image
 from intus.engine.labels import LabelMap, LabelTable
@@ -33,7 +33,7 @@ def test_canonical_axes_point_to_superior_posterior_left(volume_study):
 def test_cursor_world_round_trip_step_and_clamp(volume_study):
     _, sc = _scene(volume_study)
     events = []
-    sc.changed.connect(lambda what, l: events.append(what))
+    sc.changed.connect(events.append)
     target = sc.canonical_to_world([4, 5, 6])
     sc.set_cursor_world(target)
     np.testing.assert_allclose(sc.cursor, [4, 5, 6], atol=1e-9)
@@ -42,7 +42,29 @@ def test_cursor_world_round_trip_step_and_clamp(volume_study):
     assert sc.slice_index(0) == 7
     sc.step(0, -100)
     assert sc.slice_index(0) == 0
-    assert events.count("cursor") == 3
+    assert [type(e) for e in events] == [CursorMoved] * 3
+    assert events[-1].cursor == tuple(sc.cursor)
+
+
+def test_changes_are_typed_events_carrying_what_changed(volume_study):
+    """A data change carries its canonical box and the view it came from; nothing is left on
+    the scene for listeners to read afterwards."""
+    layers, sc = _scene(volume_study)
+    events = []
+    sc.changed.connect(events.append)
+    lab = layers.of_kind("labels")[0]
+    origin = object()
+    sc.data_changed(lab, (slice(2, 5), slice(0, 4), slice(1, 3)), origin=origin)
+    ev = events[-1]
+    assert isinstance(ev, DataChanged) and ev.layer is lab and ev.origin is origin
+    assert ev.box == sc.box_to_canonical((slice(2, 5), slice(0, 4), slice(1, 3)))
+    assert not hasattr(sc, "last_box") and not hasattr(sc, "last_origin")
+    sc.data_changed(lab)
+    assert events[-1].box is None and events[-1].origin is None
+    lab.opacity = 0.25
+    assert events[-1] == LayerChanged(lab, "opacity")
+    layers.remove(lab)
+    assert events[-1] == LayersChanged(lab)
 
 
 def test_plane_matrix_places_display_points_in_the_world(volume_study):

@@ -1,6 +1,6 @@
 import numpy as np
 
-from intus.app.layers import (ImageLayer, LabelLayer, LayerList, MeshLayer, Signal, layers_from_result,
+from intus.app.model.layers import (ImageLayer, LabelLayer, LayerList, MeshLayer, Signal, layers_from_result,
                         layers_from_study)
 from intus.engine.geometry import Geometry
 from intus.engine.image import Image

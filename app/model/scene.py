@@ -9,7 +9,8 @@ Qt-free.
 from __future__ import annotations
 
 import logging
-from typing import Callable
+from dataclasses import dataclass
+from typing import Callable, Union
 
 import numpy as np
 from numpy.typing import NDArray
@@ -23,13 +24,56 @@ from .render.planes import Plane
 log = logging.getLogger(__name__)
 
 
+# -- what a scene tells its views (``GridScene.changed(event)``) ----------------------------------
+
+@dataclass(frozen=True)
+class ReferenceChanged:
+    """The reference grid changed (another reference layer, or none)."""
+
+
+@dataclass(frozen=True)
+class LayersChanged:
+    """``layer`` was added to or removed from the scene's space."""
+
+    layer: Layer
+
+
+@dataclass(frozen=True)
+class LayerChanged:
+    """An attribute of ``layer`` changed (``"data"``: its array was replaced or must be
+    resampled again)."""
+
+    layer: Layer
+    attribute: str
+
+
+@dataclass(frozen=True)
+class DataChanged:
+    """Values of ``layer`` changed in place inside ``box`` (canonical ``((z0, z1), (y0, y1),
+    (x0, x1))``; ``None``: anywhere), in the view ``origin`` (it redraws at once, the others
+    lazily; ``None``: no view)."""
+
+    layer: Layer
+    box: tuple[tuple[int, int], ...] | None = None
+    origin: object | None = None
+
+
+@dataclass(frozen=True)
+class CursorMoved:
+    """The linked cursor moved to canonical ``(z, y, x)``."""
+
+    cursor: tuple[float, float, float]
+
+
+SceneEvent = Union[ReferenceChanged, LayersChanged, LayerChanged, DataChanged, CursorMoved]
+
+
 class GridScene:
     """Layers of ``space`` of a :class:`LayerList` on one reference grid.
 
-    ``changed(what, layer)`` is emitted with ``what`` one of ``"reference"`` (grid changed),
-    ``"layers"`` (a layer added/removed), ``"layer"`` (a layer attribute; ``layer`` given,
-    attribute in :attr:`last_attribute`), ``"data"`` (values of ``layer`` changed in place,
-    inside the canonical box :attr:`last_box`; ``None`` = anywhere), ``"cursor"``.
+    ``changed(event)`` is emitted with a :data:`SceneEvent`: :class:`ReferenceChanged`,
+    :class:`LayersChanged`, :class:`LayerChanged`, :class:`DataChanged`,
+    :class:`CursorMoved`.
     """
 
     def __init__(self, layers: LayerList, space: str = "volume") -> None:
@@ -43,11 +87,6 @@ class GridScene:
         self.shape_c: tuple[int, int, int] = (1, 1, 1)
         self.spacing_c: tuple[float, float, float] = (1.0, 1.0, 1.0)
         self.cursor = np.zeros(3)
-        self.last_attribute = ""
-        #: canonical ``((z0, z1), (y0, y1), (x0, x1))`` of the last ``"data"`` change (or None)
-        self.last_box: tuple[tuple[int, int], ...] | None = None
-        #: the view the last ``"data"`` change was made in (it redraws at once, others lazily)
-        self.last_origin: object | None = None
         self._cache: dict[int, NDArray] = {}
         layers.added.connect(self._on_added)
         layers.removed.connect(self._on_removed)
@@ -82,14 +121,14 @@ class GridScene:
             self.spacing_c = tuple(float(s) for s in self.view.spacing(self.geometry))  # type: ignore[assignment]
             self.cursor = (np.array(self.shape_c, dtype=np.float64) - 1.0) / 2.0
             self.cursor = np.floor(self.cursor)
-        self.changed.emit("reference", None)
+        self.changed.emit(ReferenceChanged())
 
     def _on_added(self, layer: Layer, index: int) -> None:
         if layer.space != self.space:
             return
         if self.reference is None or (layer.kind == "image" and self.reference.kind != "image"):
             self._choose_reference()
-        self.changed.emit("layers", layer)
+        self.changed.emit(LayersChanged(layer))
 
     def _on_removed(self, layer: Layer) -> None:
         self._cache.pop(layer.uid, None)
@@ -98,12 +137,11 @@ class GridScene:
         if layer is self.reference:
             self.reference = None
             self._choose_reference()
-        self.changed.emit("layers", layer)
+        self.changed.emit(LayersChanged(layer))
 
     def _on_layer_changed(self, layer: Layer, attr: str) -> None:
         if layer.space == self.space:
-            self.last_attribute = attr
-            self.changed.emit("layer", layer)
+            self.changed.emit(LayerChanged(layer, attr))
 
     # -- data -----------------------------------------------------------------------------
     def on_grid(self, layer: Layer) -> bool:
@@ -136,8 +174,7 @@ class GridScene:
     def invalidate(self, layer: Layer) -> None:
         """Forget the resampled copy of ``layer`` (after its data changed) and redraw."""
         self._cache.pop(layer.uid, None)
-        self.last_attribute = "data"
-        self.changed.emit("layer", layer)
+        self.changed.emit(LayerChanged(layer, "data"))
 
     def data_changed(self, layer: Layer, box_kji: tuple[slice, slice, slice] | None = None,
                      origin: object | None = None) -> None:
@@ -150,10 +187,8 @@ class GridScene:
         if layer.uid in self._cache and not self.on_grid(layer):
             self._cache.pop(layer.uid, None)
             box_kji = None
-        self.last_attribute = "data"
-        self.last_origin = origin
-        self.last_box = None if box_kji is None or self.view is None else self.box_to_canonical(box_kji)
-        self.changed.emit("data", layer)
+        box = None if box_kji is None or self.view is None else self.box_to_canonical(box_kji)
+        self.changed.emit(DataChanged(layer, box, origin))
 
     def box_to_canonical(self, box_kji: tuple[slice, slice, slice]) -> tuple[tuple[int, int], ...]:
         """Array ``(k, j, i)`` slices on the reference grid -> canonical ``(lo, hi)`` ranges."""
@@ -190,7 +225,7 @@ class GridScene:
         if np.array_equal(c, self.cursor):
             return
         self.cursor = c
-        self.changed.emit("cursor", None)
+        self.changed.emit(CursorMoved(tuple(float(x) for x in c)))
 
     def set_cursor_world(self, xyz) -> None:
         self.set_cursor(self.world_to_canonical(xyz))

@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from intus.app.render.planes import Plane
+from intus.app.model.render.planes import Plane
 
 
 def _coded_volume(shape):

@@ -35,7 +35,9 @@ class Document:
         """Add ``layer`` (and its item to the study); ``prepared`` is a resampled array from
         :meth:`GridScene.precompute` computed off the GUI thread."""
         st = self.study
-        if isinstance(layer, MeshLayer):
+        if getattr(layer, "fit_result", None) is not None:
+            pass  # shows a fit of ``study.fits``: not an item of the study itself
+        elif isinstance(layer, MeshLayer):
             st.meshes.append(layer.mesh)
         elif isinstance(layer, LabelLayer):
             st.labels.append(layer.labelmap)
@@ -46,6 +48,21 @@ class Document:
         if scene is not None and prepared is not None and scene.reference is not layer:
             scene.store(layer, prepared)
         return layer
+
+    def prepare(self, layers: list[Layer], progress: Progress | None = None,
+                cancel: CancelToken | None = None) -> list[tuple[Layer, Any]]:
+        """``(layer, prepared)`` for new layers: each resampled onto its scene's grid
+        (:meth:`GridScene.precompute`; ``None`` where nothing is to do). Heavy: run it in the
+        job that made the layers, then :meth:`add` each on the GUI thread."""
+        progress = progress or no_progress()
+        cancel = cancel or CancelToken()
+        out = []
+        for n, layer in enumerate(layers):
+            cancel.raise_if_cancelled()
+            progress(n / max(len(layers), 1), f"preparing {layer.name}")
+            sc = self.scene_of(layer)
+            out.append((layer, sc.precompute(layer) if sc is not None and not sc.empty else None))
+        return out
 
 
 def build_document(study: Study, progress: Progress | None = None,
@@ -70,18 +87,38 @@ def build_document(study: Study, progress: Progress | None = None,
     return doc
 
 
-def available_inputs(study: Study) -> dict[str, Any]:
-    """Predictor inputs (kinds of :data:`engine.predictors.INPUT_KINDS`) the study offers."""
+def input_candidates(study: Study, kind: str) -> list[tuple[str, Any]]:
+    """``(label, value)`` of every item of ``study`` that can be a predictor input of
+    ``kind`` (:mod:`engine.kinds`; old names accepted), the default first: ``body_fit`` --
+    the fits' :class:`~engine.fitting.base.BodyFit` objects, latest first (a study without
+    fits may carry a body given by its shape alone in ``provenance["fitted_body"]``);
+    ``dxa`` -- the DXA scan; ``mri`` -- the 3-D images; ``image`` -- every image; ``mesh``
+    -- the meshes."""
+    from intus.engine.kinds import BODY_FIT, DXA, IMAGE, MESH, MRI, canonical
+
+    k = canonical(kind)
+    if k == BODY_FIT:
+        out = [(r.name, r.fit) for r in reversed(study.fits)]
+        body = study.provenance.get("fitted_body") if isinstance(study.provenance, dict) else None
+        if not out and body is not None:
+            out.append(("fitted body (study provenance)", body))
+        return out
+    if k == DXA:
+        return [] if study.dxa is None else [(f"DXA scan ({study.dxa.soft.name})", study.dxa)]
+    if k == MRI:
+        return [(im.name, im) for im in study.images if not im.is_2d]
+    if k == IMAGE:
+        return [(im.name, im) for im in study.images]
+    assert k == MESH
+    return [(m.name, m) for m in study.meshes]
+
+
+def available_inputs(study: Study, keys: tuple[str, ...] = ("dxa", "mri", "mesh", "fitted_body")) -> dict[str, Any]:
+    """The default predictor input of each kind key the study offers
+    (:func:`input_candidates`' first)."""
     out: dict[str, Any] = {}
-    if study.dxa is not None:
-        out["dxa"] = study.dxa
-    if study.images:
-        out["mri"] = study.images[0]
-    if study.meshes:
-        out["mesh"] = study.meshes[0]
-    body = study.provenance.get("fitted_body") if isinstance(study.provenance, dict) else None
-    if study.fits:  # the latest fit (DxaFit / PointFit / MeshFit: model_name, shape, pose, vertices...)
-        body = study.fits[-1].fit
-    if body is not None:
-        out["fitted_body"] = body
+    for key in keys:
+        found = input_candidates(study, key)
+        if found:
+            out[key] = found[0][1]
     return out

@@ -1,12 +1,12 @@
-"""Contiguous slice copies (app.render.slice_cache): same values as slicing the volume,
+"""Contiguous slice copies (app.model.render.slice_cache): same values as slicing the volume,
 edits copied in, dropped when the array goes."""
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from intus.app.render.planes import Plane
-from intus.app.render.slice_cache import SliceCache, is_strided, transposed_copy
+from intus.app.model.render.planes import Plane
+from intus.app.model.render.slice_cache import SliceCache, is_strided, transposed_copy
 
 
 def _vol(shape=(7, 9, 11), dtype=np.int16):

@@ -1,0 +1,1 @@
+"""Qt-free application state: layers, scenes, the document, rendering maths, fit layers."""
