@@ -42,7 +42,8 @@ surface of any topology (an Anny fitted body, a scan; LPS mm, patient frame, so 
 upright along S and faces A): SKEL starts at the surface's bounding-box centre (or the
 joint targets' centroid); with joint targets (the Intus BSM joint centres of the same body:
 SKEL's 24 bones carry BSM's names) LBFGS first fits shape, pose and global transform to
-them alone; then rounds of LBFGS (2 with the pose held, 8 with everything free) on symmetric
+them alone; then rounds of LBFGS (2 with the pose held, 8 with everything free, then more at
+the final robust scale until a round lowers the energy by less than 0.2 %, at most 24) on symmetric
 point-to-plane distances (:class:`engine.fitting.points.SurfaceTerms`: target samples ->
 SKEL surface and SKEL vertices -> target, nearest compatible pairs rebuilt each round,
 robust Geman-McClure weights annealed from 150 to 10 mm, pairs over 150 mm or with normals
@@ -58,10 +59,13 @@ licensed files: the stand-ins' DOF axes, bone frames and shape spaces are ours, 
 """
 from __future__ import annotations
 
+import contextlib
+import os
+import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Mapping, Sequence
+from typing import Any, Iterator, Mapping, Sequence
 
 import numpy as np
 from numpy.typing import NDArray
@@ -89,18 +93,56 @@ def _import_body_models() -> Any:
     return SKEL
 
 
-def validate_pickle(path: Path) -> dict[str, Any]:
-    """Read a SKEL pickle and check its keys; returns the raw dict. ``InputError`` naming the
-    file when it is missing, unreadable or lacks keys."""
+_BODY_MODELS_IO = threading.Lock()
+
+
+@contextlib.contextmanager
+def _body_models_reads(path: Path, data: dict[str, Any]) -> Iterator[None]:
+    """While body-models builds its SKEL, hand it ``data`` (the dict :func:`validate_pickle`
+    read safely from ``path``) instead of letting it unpickle the file itself.
+
+    body-models' loader (``body_models.skel._io.load_model_data``) opens the file and calls
+    a plain ``pickle.load``; here that module's ``pickle`` name is bound to a reader that
+    returns ``data`` for ``path`` (the same file, even if it was swapped since the check) and
+    runs the restricted unpickler on any other file. A body-models version that reads the
+    file some other way is refused (``ModelError``) rather than trusted."""
     import pickle
+    import types
+
+    from body_models.skel import _io, _model
+
+    from intus.engine.io.safe_pickle import load_pickle_file
+
+    if getattr(_io, "pickle", None) is not pickle or getattr(_model, "load_model_data", None) is not _io.load_model_data:
+        raise ModelError("the installed body-models reads SKEL files in a way Intus cannot check (it could run "
+                         f"code from the file); install the version Intus was tested with ({INSTALL_HINT})")
+
+    def load(fh: Any, *args: Any, **kwargs: Any) -> Any:
+        name = getattr(fh, "name", None)
+        try:
+            same = isinstance(name, (str, Path)) and os.path.samefile(name, path)
+        except OSError:
+            same = False
+        return data if same else load_pickle_file(fh, str(name))
+
+    with _BODY_MODELS_IO:
+        _io.pickle = types.SimpleNamespace(load=load)  # type: ignore[attr-defined]
+        try:
+            yield
+        finally:
+            _io.pickle = pickle  # type: ignore[attr-defined]
+
+
+def validate_pickle(path: Path) -> dict[str, Any]:
+    """Read a SKEL pickle with the restricted unpickler (:func:`engine.io.safe_pickle.load_pickle`:
+    numpy / scipy.sparse arrays in plain containers, nothing from the file runs) and check its
+    keys; returns the raw dict. ``InputError`` naming the file when it is missing, unreadable,
+    names code (``UnsupportedFormatError``) or lacks keys."""
+    from intus.engine.io.safe_pickle import load_pickle
 
     if not path.is_file():
         raise InputError("SKEL model file not found", path)
-    try:
-        with open(path, "rb") as f:
-            data = pickle.load(f, encoding="latin1")
-    except Exception as exc:  # noqa: BLE001 - any unpickling failure is an input problem
-        raise InputError(f"cannot read the SKEL model pickle ({exc})", path) from exc
+    data = load_pickle(path)
     if not isinstance(data, Mapping):
         raise InputError(f"not a SKEL model pickle (a {type(data).__name__}, not a dict)", path)
     missing = [k for k in REQUIRED_KEYS if k not in data]
@@ -238,7 +280,10 @@ class PublishedSkel:
             gender = "female" if "female" in self.path.name.lower() else "male"
         SKEL = _import_body_models()
         try:
-            self.model = SKEL(model_path=self.path, gender=gender)
+            with _body_models_reads(self.path, data):
+                self.model = SKEL(model_path=self.path, gender=gender)
+        except ModelError:
+            raise
         except Exception as exc:  # noqa: BLE001 - inconsistent arrays inside a well-keyed pickle
             raise InputError(f"body-models cannot load this SKEL model ({exc})", self.path) from exc
         self.bone_names: list[str] = [str(n) for n in data["bone_names"]]
@@ -482,8 +527,11 @@ class SurfaceFitOptions:
     samples: int = 5000  # target points the fit sees
     joint_iterations: int = 60  # LBFGS on the joint targets alone (when there are any)
     placement_rounds: int = 2  # rounds with the pose held (shape and global transform)
-    rounds: int = 8  # rounds with everything free
-    iterations: int = 12  # LBFGS iterations per round
+    rounds: int = 8  # rounds with everything free, the robust scale annealed to its end
+    iterations: int = 12  # LBFGS iterations per round (at most)
+    max_polish_rounds: int = 24  # then rounds at the final scale until converged, at most this many
+    polish_iterations: int = 25  # LBFGS iterations per such round (at most)
+    tolerance: float = 2e-3  # converged: a round lowers the energy by less than this fraction
     w_betas: float = 0.005  # per unit beta^2 (betas ~ N(0, 1))
     w_pose: float = 0.02  # per rad^2
     w_joints: float = 0.05  # joint targets during the surface rounds (1 in the joint stage)
@@ -602,7 +650,9 @@ def _fit_to_surface(model: PublishedSkel, vertices_mm: Any, faces: Any, joints_m
             e.backward()
             return e
 
-        return float(opt.step(closure).detach())
+        opt.step(closure)
+        with torch.no_grad():  # the energy where the round ended (LBFGS returns where it began)
+            return float(energy())
 
     def report(f: float, msg: str) -> None:
         if progress is not None:
@@ -611,24 +661,37 @@ def _fit_to_surface(model: PublishedSkel, vertices_mm: Any, faces: Any, joints_m
     if names and opts.joint_iterations:
         report(0.05, f"SKEL: {len(names)} joint targets")
         run([betas, pose, rot, trans_dm], lambda: joint_energy() + priors(), opts.joint_iterations)
+    w_j = opts.w_joints if names else 0.0
+
+    def energy() -> Any:
+        e1, e2 = terms(skin_lps(), 1)
+        e = e1 + e2 + priors()
+        return e + w_j * joint_energy() if w_j else e
+
+    def fit_round(placing: bool, robust_mm: float, iterations: int) -> float:
+        """Closest points refreshed, then LBFGS on them; the energy where the round ended."""
+        terms.robust_mm = robust_mm
+        with torch.no_grad():
+            terms.correspondences(skin_lps())
+        return run([betas, rot, trans_dm] if placing else [betas, pose, rot, trans_dm], energy, iterations)
+
+    # the robust scale annealed from coarse to fine, then rounds at the final scale until a round
+    # no longer lowers the energy: a fixed schedule stopped short (a limb left bent ~25 mm off)
     total = opts.placement_rounds + opts.rounds
     energy_val = float("nan")
     for r in range(total):
         placing = r < opts.placement_rounds
         f = 0.0 if placing else (r - opts.placement_rounds) / max(opts.rounds - 1, 1)
-        terms.robust_mm = opts.robust_start_mm * (opts.robust_end_mm / opts.robust_start_mm) ** f
-        with torch.no_grad():
-            terms.correspondences(skin_lps())
-        w_j = opts.w_joints if names else 0.0
-
-        def energy() -> Any:
-            e1, e2 = terms(skin_lps(), 1)
-            e = e1 + e2 + priors()
-            return e + w_j * joint_energy() if w_j else e
-
-        params = [betas, rot, trans_dm] if placing else [betas, pose, rot, trans_dm]
-        energy_val = run(params, energy, opts.iterations)
-        report(0.1 + 0.8 * (r + 1) / total, f"SKEL surface fit {r + 1}/{total}: energy {energy_val:.3f}")
+        robust_mm = opts.robust_start_mm * (opts.robust_end_mm / opts.robust_start_mm) ** f
+        energy_val = fit_round(placing, robust_mm, opts.iterations)
+        report(0.1 + 0.6 * (r + 1) / total, f"SKEL surface fit {r + 1}/{total}: energy {energy_val:.3f}")
+    converged, polish = False, 0
+    while not converged and polish < opts.max_polish_rounds:
+        prev = energy_val
+        energy_val = fit_round(False, opts.robust_end_mm, opts.polish_iterations)
+        polish += 1
+        converged = prev - energy_val <= opts.tolerance * abs(energy_val)
+        report(0.7 + 0.2 * polish / opts.max_polish_rounds, f"SKEL surface fit, refining: energy {energy_val:.4f}")
 
     with torch.no_grad():
         v = skin_lps().double().numpy()
@@ -645,6 +708,7 @@ def _fit_to_surface(model: PublishedSkel, vertices_mm: Any, faces: Any, joints_m
         "skel_to_target_mean_mm": float(d_st.mean()), "skel_to_target_p95_mm": float(np.percentile(d_st, 95)),
         "skel_to_target_max_mm": float(d_st.max()),
         "energy": energy_val, "joint_targets": len(names), "seconds": time.monotonic() - t0,
+        "converged": converged, "rounds": total + polish,
     }
     if names:
         metrics["joint_target_mean_mm"] = float(np.linalg.norm(joints[j_idx.numpy()] - j_tgt.double().numpy(), axis=1).mean())

@@ -112,6 +112,51 @@ def test_bad_files_name_the_file(tmp_path):
         PublishedSkel(tmp_path / "junk.pkl")
 
 
+def test_a_crafted_skel_pickle_runs_no_code(tmp_path):
+    """A well-keyed SKEL pickle with an os.system payload (the reproduced attack): refused by
+    the check and by PublishedSkel, before any code of the file runs."""
+    import os
+    import pickle
+
+    from intus.engine.errors import UnsupportedFormatError
+
+    marker = tmp_path / "ran"
+
+    class Evil:
+        def __reduce__(self):
+            return os.system, (f"touch '{marker}'",)
+
+    data = write_tetra_standin(tmp_path / "skel_male.pkl", np.random.default_rng(2))
+    path = tmp_path / "evil" / "skel_male.pkl"
+    path.parent.mkdir()
+    path.write_bytes(pickle.dumps({**data, "bone_names": [Evil()] + data["bone_names"][1:]}))
+    for load in (validate_pickle, PublishedSkel):
+        with pytest.raises(UnsupportedFormatError, match="refusing to load posix.system") as err:
+            load(path)
+        assert str(path) in str(err.value)
+        assert not marker.exists()
+
+
+def test_body_models_never_unpickles_the_file(tmp_path, monkeypatch):
+    """body-models reads the SKEL file with a plain pickle.load: PublishedSkel hands it the
+    safely read dict instead (pickle.load made to fail here), and restores body-models after."""
+    import pickle
+
+    from body_models.skel import _io
+
+    path = tmp_path / "skel_female.pkl"
+    data = write_tetra_standin(path, np.random.default_rng(3))
+
+    def refuse(*args, **kwargs):
+        raise AssertionError("plain pickle.load called on a user's file")
+
+    monkeypatch.setattr(pickle, "load", refuse)
+    model = PublishedSkel(path)
+    assert model.num_skin_vertices == len(data["skin_template_v"])
+    np.testing.assert_allclose(model.model.rest_vertices.numpy(), data["skin_template_v"], atol=1e-6)
+    assert _io.pickle is pickle
+
+
 def test_predictor_runs_the_published_model(standin):
     path, _, skel = standin
     pose = {"elbow_flexion_l": 1.0, "pelvis_tilt": 0.2}

@@ -16,7 +16,7 @@ from intus.engine.jobs import CancelToken, Progress
 from intus.engine.mesh import winding_numbers
 from intus.engine.skeleton.geometry import opensim_to_lps
 from intus.plugins.skel import SkelPredictor
-from intus.plugins.skel.published import check_surface, fit_to_surface
+from intus.plugins.skel.published import SurfaceFitOptions, check_surface, fit_to_surface
 
 from .conftest import BODY_SHAPE as SHAPE
 from .skel_standin import TEMPLATE_SHAPE
@@ -70,27 +70,44 @@ def test_a_taller_body_has_proportionally_longer_bones(human_standin, human_skel
         assert g1 == pytest.approx(ratio * g0, abs=1.0) and g2 == pytest.approx(g1, abs=0.5), bone
 
 
-def test_surface_fit_recovers_a_remeshed_skel_body(human_skel):
+#: poses fitted back from their surface alone: the right leg and left arm bent, and the mirror
+POSE_A = ({"knee_angle_r": 0.5, "hip_flexion_r": 0.3, "elbow_flexion_l": 0.4, "shoulder_r_x": 0.2,
+           "lumbar_extension": 0.1, "pelvis_rotation": 0.15}, (20.0, -30.0, 900.0))
+POSE_B = ({"knee_angle_l": 0.6, "hip_flexion_l": 0.4, "elbow_flexion_r": 0.5, "shoulder_l_x": 0.25,
+           "lumbar_bending": 0.08, "pelvis_rotation": -0.1}, (-15.0, 10.0, 880.0))
+
+
+@pytest.mark.parametrize("posed_as, seed", [(POSE_A, 3), (POSE_B, 1)], ids=["pose_a-seed3", "pose_b-seed1"])
+def test_surface_fit_recovers_a_remeshed_skel_body(human_skel, posed_as, seed):
     """SKEL posed and shaped, its skin re-meshed (another topology, jittered 1 mm): fitted
-    back from the surface alone (no joint targets)."""
+    back from the surface alone (no joint targets), to convergence.
+
+    Bounds from the measured spread (pose A with re-mesh seeds 0-6 and pose B with 0-2, at
+    1 and 2 torch threads, which give the same fit: it runs on one): surface means 0.73-0.77 mm,
+    p95 1.8-1.9 mm; joint errors mean 1.0-1.2 mm, max 3.3-6.8 mm (a scapula), the named joints
+    at most 3.3 mm. The schedule this replaced, a fixed number of rounds, stopped with the left
+    arm bent on pose A seed 3 (hand 18.5 mm off, as another machine reported for seed 0)."""
     skel = human_skel
-    pose = {"knee_angle_r": 0.5, "hip_flexion_r": 0.3, "elbow_flexion_l": 0.4, "shoulder_r_x": 0.2,
-            "lumbar_extension": 0.1, "pelvis_rotation": 0.15}
-    truth = skel.forward(BETAS, pose, translation_mm=(20.0, -30.0, 900.0))
-    v, f = remesh(truth.skin.vertices, truth.skin.faces)
+    pose, translation_mm = posed_as
+    truth = skel.forward(BETAS, pose, translation_mm=translation_mm)
+    v, f = remesh(truth.skin.vertices, truth.skin.faces, seed=seed)
     assert len(v) != skel.num_skin_vertices
     fit = fit_to_surface(skel, v, f)
     m = fit.metrics
-    assert m["target_to_skel_mean_mm"] < 5.0 and m["skel_to_target_mean_mm"] < 5.0, m
-    assert m["target_to_skel_p95_mm"] < 15.0 and m["skel_to_target_p95_mm"] < 15.0, m
+    assert m["converged"] and m["rounds"] < 10 + SurfaceFitOptions().max_polish_rounds, m
+    assert m["target_to_skel_mean_mm"] < 2.0 and m["skel_to_target_mean_mm"] < 2.0, m
+    assert m["target_to_skel_p95_mm"] < 4.5 and m["skel_to_target_p95_mm"] < 4.5, m
     err = joint_errors(skel, fit, truth)
-    assert np.mean(list(err.values())) < 10.0 and max(err.values()) < 25.0, err
-    for k in ("pelvis", "femur_r", "tibia_r", "talus_r", "tibia_l", "humerus_r", "ulna_l", "hand_l", "head"):
-        assert err[k] < 15.0, (k, err[k])
+    assert np.mean(list(err.values())) < 3.0 and max(err.values()) < 12.0, err
+    for k in ("pelvis", "femur_r", "tibia_r", "talus_r", "femur_l", "tibia_l", "humerus_r", "humerus_l",
+              "ulna_r", "ulna_l", "hand_r", "hand_l", "head"):
+        assert err[k] < 7.0, (k, err[k])
 
 
 def test_surface_fit_with_joint_targets_recovers_a_strong_pose(human_skel):
-    """A flexed elbow and knee: with (noisy, 8 mm) joint targets every joint comes back."""
+    """A flexed elbow and knee: with (noisy, 8 mm) joint targets every joint comes back.
+    Measured (re-mesh / noise seeds 1/2 and 4/5): surface means 0.71-0.78 mm, worst joint
+    3.3-4.5 mm, joints 11.8-12.0 mm from their noisy targets (8 mm per axis: ~13 mm expected)."""
     skel = human_skel
     pose = {"knee_angle_r": 0.8, "hip_flexion_r": 0.5, "elbow_flexion_l": 1.0, "shoulder_r_x": 0.3,
             "lumbar_extension": 0.1, "head_twist": 0.3}
@@ -100,9 +117,10 @@ def test_surface_fit_with_joint_targets_recovers_a_strong_pose(human_skel):
     targets = {k: x + rng.normal(0.0, 8.0, 3) for k, x in truth.joint_centres.items()}
     fit = fit_to_surface(skel, v, f, targets)
     m = fit.metrics
-    assert m["target_to_skel_mean_mm"] < 3.0 and m["skel_to_target_mean_mm"] < 3.0, m
+    assert m["converged"], m
+    assert m["target_to_skel_mean_mm"] < 2.0 and m["skel_to_target_mean_mm"] < 2.0, m
     err = joint_errors(skel, fit, truth)
-    assert max(err.values()) < 15.0, err
+    assert max(err.values()) < 10.0, err
     assert m["joint_targets"] == 24 and m["joint_target_mean_mm"] < 20.0
 
 
