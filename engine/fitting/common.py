@@ -117,3 +117,30 @@ def volume_torch(v: torch.Tensor, faces: torch.Tensor) -> torch.Tensor:
     """Signed enclosed volume of a closed mesh (units of v cubed), differentiable."""
     a, b, c = v[faces[:, 0]], v[faces[:, 1]], v[faces[:, 2]]
     return (torch.cross(a, b, dim=1) * c).sum() / 6.0
+
+
+class Convergence:
+    """Stop rule of the fits' Adam loops: feed the objective after every step; ``converged``
+    once the mean of the last ``window`` values lies less than ``tol`` (relative) below the
+    mean of the ``window`` before (Adam's step-to-step noise averages out over a window).
+    The loop's own step count stays the cap, so a fit never runs longer than its schedule;
+    ``steps`` counts the values seen."""
+
+    def __init__(self, window: int = 10, tol: float = 2e-4) -> None:
+        self.window, self.tol = window, tol
+        self.values: list[float] = []
+        self.converged = False
+
+    @property
+    def steps(self) -> int:
+        return len(self.values)
+
+    def __call__(self, value: float) -> bool:
+        """Record ``value`` (finite objective); True when the loop should stop."""
+        self.values.append(float(value))
+        w = self.window
+        if len(self.values) >= 2 * w:
+            before = sum(self.values[-2 * w:-w]) / w
+            last = sum(self.values[-w:]) / w
+            self.converged = before - last <= self.tol * abs(last)
+        return self.converged

@@ -40,12 +40,11 @@ from scipy.spatial import cKDTree
 from ..errors import InputError
 from ..geometry import Geometry
 from ..jobs import CancelToken, Job, Progress, no_progress
-from ..mesh import Mesh
-from ..body.model import BodyModel, WorldTransform, cpu_fit_mode
-from .common import POSE_SIGMA, lying_pose, pose_sigma_native, shape_prior, vertex_normals
+from ..body.model import BodyModel, cpu_fit_mode
+from .common import POSE_SIGMA, Convergence, lying_pose, pose_sigma_native, shape_prior, vertex_normals
 from .silhouette import (agreement_map, boundary_pixels, iou, outside_distance, project,
                          project_np, rasterize, sample_map)
-from .store import base_arrays, base_fields, base_params, read_fit_folder, write_fit_folder
+from .base import BodyFit, read_fit_folder, write_fit_folder
 
 #: joints moved in the first (placement) stage
 STAGE1_JOINTS = ("pelvis", "shoulder.L", "shoulder.R", "elbow.L", "elbow.R", "hip.L", "hip.R")
@@ -78,31 +77,22 @@ class DxaFitOptions:
 
 
 @dataclass
-class DxaFit:
-    """A body fitted to a DXA silhouette; geometry in world LPS mm.
+class DxaFit(BodyFit):
+    """A body fitted to a DXA silhouette (:class:`BodyFit`, kind ``"dxa"``); geometry in world
+    LPS mm.
 
-    ``shape`` phenotype name -> value; ``pose`` (J, 3) axis-angle (model native axes);
-    ``translation_mm`` world translation added after the model's native transform;
-    ``metrics``: ``iou``, ``boundary_mm`` (mean symmetric distance between the silhouette
-    outlines), ``seconds``, ``iterations``, final loss terms.
+    ``iou``: the rasterised projected body against the skin mask at full resolution;
+    ``skin_mask`` ``(ny, nx)`` bool: the mask M_S the fit used, on the DXA grid (``None`` for
+    fits saved before it was kept); ``metrics``: ``boundary_mm`` (mean symmetric distance
+    between the silhouette outlines), ``seconds``, ``iterations``, final loss terms;
+    ``history``: the loss per step.
     """
 
-    model_name: str
-    shape: dict[str, float]
-    pose: NDArray[np.float64]
-    translation_mm: NDArray[np.float64]
-    transform: WorldTransform
-    vertices: NDArray[np.float64]
-    joints: NDArray[np.float64]
-    faces: NDArray[np.int64]
-    iou: float
-    flagged: bool
-    reason: str
-    metrics: dict[str, Any] = field(default_factory=dict)
-    history: list[float] = field(default_factory=list)
+    kind = "dxa"
 
-    def mesh(self, name: str = "body fit") -> Mesh:
-        return Mesh(self.vertices, self.faces, name=name)
+    iou: float = field(default=float("nan"), kw_only=True)
+    history: list[float] = field(default_factory=list, kw_only=True)
+    skin_mask: NDArray[np.bool_] | None = field(default=None, kw_only=True)
 
     def silhouette(self, geometry: Geometry, shape: tuple[int, int]) -> NDArray[np.bool_]:
         return rasterize(project_np(self.vertices, geometry), self.faces, shape)
@@ -114,16 +104,19 @@ class DxaFit:
 
     # -- persistence (params JSON + arrays NPZ + mesh PLY + metrics JSON) --------------------
     def save(self, folder: str | Path) -> None:
-        arrays = dict(base_arrays(self), history=np.asarray(self.history, float))
-        write_fit_folder(folder, base_params(self, "dxa"), arrays, {"body.ply": self.mesh()}, {"iou": self.iou, **self.metrics})
+        arrays = dict(self.base_arrays(), history=np.asarray(self.history, float))
+        if self.skin_mask is not None:
+            arrays["skin_mask"] = np.asarray(self.skin_mask, bool)
+        write_fit_folder(folder, self.base_params(), arrays, {"body.ply": self.mesh()}, {"iou": self.iou, **self.metrics})
 
     @classmethod
     def load(cls, folder: str | Path) -> "DxaFit":
         params, arrays, metrics = read_fit_folder(folder, "the DXA fit")
         try:
             score = float(metrics.pop("iou"))
-            return cls(**base_fields(params, arrays), iou=score, flagged=bool(params["flagged"]),
-                       reason=str(params["reason"]), metrics=metrics, history=arrays["history"].tolist())
+            mask = arrays.get("skin_mask")
+            return cls(**cls.base_fields(params, arrays), iou=score, metrics=metrics, history=arrays["history"].tolist(),
+                       skin_mask=None if mask is None else mask.astype(bool))
         except (KeyError, TypeError, ValueError) as exc:
             raise InputError(f"cannot read the DXA fit ({exc})", Path(folder)) from exc
 
@@ -352,7 +345,9 @@ def _fit_dxa(mask, geometry, model, landmarks, sex, height_m, options, progress,
     stage1_mask = torch.zeros(len(pose_joints), 1)
     stage1_mask[stage1_idx] = 1.0
     it = 0
+    stages: list[dict[str, Any]] = []
     for stage, n in ((1, n1), (2, n2)):
+        conv = Convergence()  # stops the stage once flat; n stays the cap
         groups = [{"params": [dpose], "lr": opts.lr_pose},
                   {"params": [trans], "lr": opts.lr_translation_mm},
                   {"params": [shape_p], "lr": opts.lr_shape}]
@@ -374,6 +369,9 @@ def _fit_dxa(mask, geometry, model, landmarks, sex, height_m, options, progress,
             it += 1
             if it % 5 == 0 or it == total_it:
                 progress(0.95 * it / total_it, f"stage {stage}: energy {history[-1]:.3f}")
+            if conv(history[-1]):
+                break
+        stages.append({"stage": stage, "iterations": conv.steps, "converged": conv.converged})
         if n:
             terms = {k: float(x.detach()) for k, x in e.items()}
 
@@ -393,11 +391,12 @@ def _fit_dxa(mask, geometry, model, landmarks, sex, height_m, options, progress,
               "the DXA silhouette (check the skin mask, the pose or an unusual body shape)") if flagged else ""
     shape_final = shape_p.detach().clamp(lo, hi)
     metrics = {"boundary_mm": bmm, "seconds": time.monotonic() - t0, "iterations": it,
+               "converged": all(x["converged"] for x in stages if x["iterations"]), "stages": stages,
                "energy": terms, "work_spacing_mm": pix_mm}
     progress(1.0, f"IoU {score:.3f}")
     return DxaFit(model.name, model.shape_to_dict(shape_final), pose[0].double().numpy(),
                   trans.detach().double().numpy(), transform, verts, joints, np.asarray(faces, np.int64),
-                  score, flagged, reason, metrics, history)
+                  flagged, reason, metrics, iou=score, history=history, skin_mask=full_mask)
 
 
 def _boundary_distance_mm(a: NDArray, b: NDArray, geometry: Geometry) -> float:

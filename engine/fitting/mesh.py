@@ -44,9 +44,9 @@ from ..errors import InputError
 from ..jobs import CancelToken, Job, Progress, no_progress
 from ..mesh import Mesh
 from ..body.model import BodyModel, WorldTransform, cpu_fit_mode
-from .common import lying_pose, shape_prior
+from .common import Convergence, lying_pose, shape_prior
 from .points import SurfaceTerms, distance_flag, free_form_fit, point_to_surface, surface_samples
-from .store import base_arrays, base_fields, base_params, read_fit_folder, write_fit_folder
+from .base import BodyFit, read_fit_folder, write_fit_folder
 
 #: +Y up, +Z front, +X the subject's left (SMPL, glTF, most graphics tools) -> LPS
 Y_UP_TO_LPS = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]])
@@ -83,8 +83,9 @@ class MeshFitOptions:
 
 
 @dataclass
-class MeshFit:
-    """The body model registered to a surface mesh; geometry in world LPS mm.
+class MeshFit(BodyFit):
+    """The body model registered to a surface mesh (:class:`BodyFit`, kind ``"mesh"``);
+    geometry in world LPS mm.
 
     ``vertices``: the model fit (shape + pose); ``registered_vertices``: the free-form fit on
     it (the model's topology, following the target; equal to ``vertices`` without the
@@ -92,33 +93,21 @@ class MeshFit:
     applied to the target's coordinates before fitting (identity for LPS mm meshes).
     """
 
-    model_name: str
-    shape: dict[str, float]
-    pose: NDArray[np.float64]
-    translation_mm: NDArray[np.float64]
-    transform: WorldTransform
-    vertices: NDArray[np.float64]
-    registered_vertices: NDArray[np.float64]
-    joints: NDArray[np.float64]
-    faces: NDArray[np.int64]
-    flagged: bool
-    reason: str
-    metrics: dict[str, Any] = field(default_factory=dict)
-    input_transform: WorldTransform = field(default_factory=lambda: WorldTransform(scale=1.0))
+    kind = "mesh"
+
+    registered_vertices: NDArray[np.float64] = field(kw_only=True)
+    input_transform: WorldTransform = field(default_factory=lambda: WorldTransform(scale=1.0), kw_only=True)
 
     @property
     def offsets_mm(self) -> NDArray[np.float64]:
         return self.registered_vertices - self.vertices
 
-    def mesh(self, name: str = "body fit") -> Mesh:
-        return Mesh(self.vertices, self.faces, name=name)
-
     def registered_mesh(self, name: str = "registered surface") -> Mesh:
         return Mesh(self.registered_vertices, self.faces, name=name)
 
     def save(self, folder: str | Path) -> None:
-        params = dict(base_params(self, "mesh"), input_transform=self.input_transform.to_dict())
-        arrays = dict(base_arrays(self), registered_vertices=self.registered_vertices)
+        params = dict(self.base_params(), input_transform=self.input_transform.to_dict())
+        arrays = dict(self.base_arrays(), registered_vertices=self.registered_vertices)
         write_fit_folder(folder, params, arrays,
                          {"body.ply": self.mesh(), "registered.ply": self.registered_mesh()}, self.metrics)
 
@@ -126,8 +115,7 @@ class MeshFit:
     def load(cls, folder: str | Path) -> "MeshFit":
         params, a, metrics = read_fit_folder(folder, "the mesh fit")
         try:
-            return cls(**base_fields(params, a), registered_vertices=a["registered_vertices"],
-                       flagged=bool(params["flagged"]), reason=str(params["reason"]), metrics=metrics,
+            return cls(**cls.base_fields(params, a), registered_vertices=a["registered_vertices"], metrics=metrics,
                        input_transform=WorldTransform.from_dict(params["input_transform"]))
         except (KeyError, TypeError, ValueError) as exc:
             raise InputError(f"cannot read the mesh fit ({exc})", Path(folder)) from exc
@@ -305,6 +293,9 @@ def _fit_mesh(target, model, sex, free_form, units, frame, start_pose, options, 
         if "height" in names:
             shape_mask[0, names.index("height")] = 1.0
         terms.reset()
+        # placement (fixed robust scale) stops once flat; the annealed stage runs its schedule,
+        # since its objective changes with the scale until the last step
+        conv = Convergence()
         for it in range(n):
             cancel.raise_if_cancelled()
             if placement:
@@ -327,7 +318,12 @@ def _fit_mesh(target, model, sex, free_form, units, frame, start_pose, options, 
             opt.step()
             sched.step()
             tick(label, float(e.detach()))
+            if placement and conv(float(e.detach())):
+                break
+        stages.append({"stage": label, "iterations": it + 1 if n else 0,
+                       "converged": conv.converged if placement else None})  # None: ran its schedule
 
+    stages: list[dict[str, Any]] = []
     stage(opts.placement_iterations, True, "placement")
     stage(opts.pose_iterations, False, "shape and pose")
     with torch.no_grad():
@@ -337,10 +333,12 @@ def _fit_mesh(target, model, sex, free_form, units, frame, start_pose, options, 
         free_terms = SurfaceTerms(pts, nrm, faces, model.num_vertices, max_pair_mm=opts.max_pair_mm / 3,
                                   refresh=opts.normal_refresh, robust_mm=opts.robust_end_mm,
                                   max_normal_angle_deg=opts.max_normal_angle_deg)
+        conv = Convergence()
         reg = free_form_fit(s_fit, free_terms, opts.free_iterations, lr_mm=opts.lr_offsets_mm,
                             w_model_to_scan=opts.w_model_to_scan, w_laplacian=opts.w_laplacian,
                             w_tangential=opts.w_tangential, cancel=cancel,
-                            tick=lambda e: tick("free-form", e))
+                            tick=lambda e: tick("free-form", e), convergence=conv)
+        stages.append({"stage": "free-form", "iterations": conv.steps, "converged": conv.converged})
     else:
         reg = s_fit.clone()
 
@@ -364,7 +362,7 @@ def _fit_mesh(target, model, sex, free_form, units, frame, start_pose, options, 
         "registered_volume_diff_pct": None if not v_target else 100.0 * (v_reg - v_target) / v_target,
         "target_closed": closed, "target_vertices": int(len(tv)), "target_faces": int(len(tf)),
         "samples": int(len(pts)), "start_pose": start_label, "free_form": free,
-        "seconds": time.monotonic() - t0,
+        "seconds": time.monotonic() - t0, "stages": stages,
     }
     flagged, reason = distance_flag(metrics["mean_mm"], metrics["p95_mm"], opts.flag_mean_mm, opts.flag_p95_mm,
                                     f"the mesh {target.name!r}")
@@ -372,8 +370,9 @@ def _fit_mesh(target, model, sex, free_form, units, frame, start_pose, options, 
     pose[0, pose_joints] += dpose.detach()
     progress(1.0, f"mean distance {metrics['mean_mm']:.1f} mm")
     return MeshFit(model.name, model.shape_to_dict(shape_p.detach().clamp(lo, hi)), pose[0].double().numpy(),
-                   trans.detach().double().numpy(), transform, sv, rv, out.joints[0].double().numpy(),
-                   np.asarray(faces, np.int64), flagged, reason, metrics, to_world)
+                   trans.detach().double().numpy(), transform, sv, out.joints[0].double().numpy(),
+                   np.asarray(faces, np.int64), flagged, reason, metrics, registered_vertices=rv,
+                   input_transform=to_world)
 
 
 def fit_mesh_job(target: Mesh, **kwargs: Any) -> Job[MeshFit]:

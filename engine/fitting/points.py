@@ -35,9 +35,10 @@ from ..errors import InputError
 from ..geometry import Geometry
 from ..jobs import CancelToken, Job, Progress, no_progress
 from ..mesh import Mesh
-from ..body.model import BodyModel, WorldTransform, cpu_fit_mode
-from .common import POSE_SIGMA, lying_pose, pose_sigma_native, shape_prior, vertex_normals, volume_torch
-from .store import base_arrays, base_fields, base_params, read_fit_folder, write_fit_folder
+from ..body.model import BodyModel, cpu_fit_mode
+from .common import (POSE_SIGMA, Convergence, lying_pose, pose_sigma_native, shape_prior, vertex_normals,
+                     volume_torch)
+from .base import BodyFit, read_fit_folder, write_fit_folder
 
 
 @dataclass
@@ -67,8 +68,8 @@ class PointFitOptions:
 
 
 @dataclass
-class PointFit:
-    """A body fitted to an MRI skin point cloud (LPS mm).
+class PointFit(BodyFit):
+    """A body fitted to an MRI skin point cloud (:class:`BodyFit`, kind ``"mri"``; LPS mm).
 
     ``vertices``: the volume-preserving model fit ``S``; ``tight_vertices``: the free-form
     tight fit ``f``; ``compression_mm`` = ``tight_vertices - vertices`` (N, 3);
@@ -78,40 +79,27 @@ class PointFit:
     :attr:`PointFitOptions.flag_mean_mm` / ``flag_p95_mm``.
     """
 
-    model_name: str
-    shape: dict[str, float]
-    pose: NDArray[np.float64]
-    translation_mm: NDArray[np.float64]
-    transform: WorldTransform
-    vertices: NDArray[np.float64]
-    tight_vertices: NDArray[np.float64]
-    joints: NDArray[np.float64]
-    faces: NDArray[np.int64]
-    metrics: dict[str, Any] = field(default_factory=dict)
-    flagged: bool = False
-    reason: str = ""
+    kind = "mri"
+
+    tight_vertices: NDArray[np.float64] = field(kw_only=True)
 
     @property
     def compression_mm(self) -> NDArray[np.float64]:
         return self.tight_vertices - self.vertices
 
-    def mesh(self, name: str = "body fit") -> Mesh:
-        return Mesh(self.vertices, self.faces, name=name)
-
     def tight_mesh(self, name: str = "skin (tight fit)") -> Mesh:
         return Mesh(self.tight_vertices, self.faces, name=name)
 
     def save(self, folder: str | Path) -> None:
-        arrays = dict(base_arrays(self), tight_vertices=self.tight_vertices)
-        write_fit_folder(folder, base_params(self, "points"), arrays, {"body.ply": self.mesh(), "skin_tight.ply": self.tight_mesh()},
+        arrays = dict(self.base_arrays(), tight_vertices=self.tight_vertices)
+        write_fit_folder(folder, self.base_params(), arrays, {"body.ply": self.mesh(), "skin_tight.ply": self.tight_mesh()},
                          self.metrics)
 
     @classmethod
     def load(cls, folder: str | Path) -> "PointFit":
         params, a, metrics = read_fit_folder(folder, "the point-cloud fit")
         try:
-            return cls(**base_fields(params, a), tight_vertices=a["tight_vertices"], metrics=metrics,
-                       flagged=bool(params.get("flagged", False)), reason=str(params.get("reason", "")))
+            return cls(**cls.base_fields(params, a), tight_vertices=a["tight_vertices"], metrics=metrics)
         except (KeyError, TypeError, ValueError) as exc:
             raise InputError(f"cannot read the point-cloud fit ({exc})", Path(folder)) from exc
 
@@ -364,19 +352,22 @@ class SurfaceTerms:
 
 def free_form_fit(base: torch.Tensor, terms: SurfaceTerms, iterations: int, *, lr_mm: float = 1.0,
                   w_model_to_scan: float = 0.5, w_laplacian: float = 5.0, w_tangential: float = 0.2,
-                  cancel: CancelToken | None = None, tick: Any = None) -> torch.Tensor:
+                  cancel: CancelToken | None = None, tick: Any = None,
+                  convergence: Convergence | None = None) -> torch.Tensor:
     """Free-form tight fit: per-vertex offsets ``o`` (N, 3) mm on ``base`` (N, 3) (the
     mesh of ``terms.faces``) minimising ``e1 + w_model_to_scan e2`` of ``terms`` plus
     ``w_laplacian`` mean ``|L o / tau|^2`` (uniform graph Laplacian: smooth offsets) plus
     ``w_tangential`` mean ``|o_tangential / tau|^2`` (point-to-plane data cannot see sliding
-    along the surface). Adam, ``iterations`` steps; ``tick(energy)`` after each. Returns
-    ``base + o`` (detached)."""
+    along the surface). Adam, at most ``iterations`` steps, stopped once the energy is flat
+    (``convergence``, default :class:`Convergence`, holds the count); ``tick(energy)`` after
+    each. Returns ``base + o`` (detached)."""
     cancel = cancel or CancelToken()
     faces, tau = terms.faces, terms.tau
     lap = _laplacian(faces, len(base))
     off = torch.zeros_like(base, requires_grad=True)
     base_n = torch.as_tensor(vertex_normals(base.double().numpy(), faces), dtype=torch.float32)
     opt = torch.optim.Adam([off], lr=lr_mm)
+    conv = convergence if convergence is not None else Convergence()
     terms.reset()
     for it in range(iterations):
         cancel.raise_if_cancelled()
@@ -392,6 +383,8 @@ def free_form_fit(base: torch.Tensor, terms: SurfaceTerms, iterations: int, *, l
         opt.step()
         if tick is not None:
             tick(float(e.detach()))
+        if conv(float(e.detach())):
+            break
     return (base + off).detach()
 
 
@@ -501,6 +494,7 @@ def _fit_points(points, normals, model, sex, table_normal, options, progress, ca
                                 {"params": [dpose], "lr": opts.lr_pose},
                                 {"params": [trans], "lr": opts.lr_translation_mm}])
         sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, max(n, 1), eta_min=0.1 * opts.lr_pose)
+        conv = Convergence()  # n stays the cap
         terms.reset()
         for it in range(n):
             cancel.raise_if_cancelled()
@@ -515,11 +509,19 @@ def _fit_points(points, normals, model, sex, table_normal, options, progress, ca
             opt.step()
             sched.step()
             tick(stage, float(e.detach()))
+            if conv(float(e.detach())):
+                break
+        stages.append({"stage": stage, "iterations": conv.steps, "converged": conv.converged})
 
     def free_fit(base: torch.Tensor, n: int, stage: str) -> torch.Tensor:
-        return free_form_fit(base, terms, n, lr_mm=opts.lr_offsets_mm, w_model_to_scan=opts.w_model_to_scan,
-                             w_laplacian=opts.w_laplacian, w_tangential=opts.w_tangential, cancel=cancel,
-                             tick=lambda e: tick(stage, e))
+        conv = Convergence()
+        out = free_form_fit(base, terms, n, lr_mm=opts.lr_offsets_mm, w_model_to_scan=opts.w_model_to_scan,
+                            w_laplacian=opts.w_laplacian, w_tangential=opts.w_tangential, cancel=cancel,
+                            tick=lambda e: tick(stage, e), convergence=conv)
+        stages.append({"stage": stage, "iterations": conv.steps, "converged": conv.converged})
+        return out
+
+    stages: list[dict[str, Any]] = []
 
     # 1. initial fit, 2. tight fit -> V0, 3. volume-preserving weighted fit, 4. tight fit
     param_fit(opts.initial_iterations, uniform, None, "initial fit")
@@ -545,14 +547,15 @@ def _fit_points(points, normals, model, sex, table_normal, options, progress, ca
         "tight_mean_mm": float(d_f.mean()), "tight_p95_mm": float(np.percentile(d_f, 95)),
         "volume_l": vol_s * 1e-6, "tight_volume_l": v0 * 1e-6,
         "volume_diff_pct": 100.0 * (vol_s - v0) / v0, "points": int(len(pts)),
-        "seconds": time.monotonic() - t0,
+        "seconds": time.monotonic() - t0, "stages": stages,
+        "converged": all(x["converged"] for x in stages if x["iterations"]),
     }
     flagged, reason = distance_flag(metrics["mean_mm"], metrics["p95_mm"], opts.flag_mean_mm, opts.flag_p95_mm,
                                     "the skin points")
     progress(1.0, f"mean distance {metrics['mean_mm']:.1f} mm")
     return PointFit(model.name, model.shape_to_dict(shape_p.detach().clamp(lo, hi)), pose[0].double().numpy(),
-                    trans.detach().double().numpy(), transform, sv, fv, out.joints[0].double().numpy(),
-                    np.asarray(faces, np.int64), metrics, flagged, reason)
+                    trans.detach().double().numpy(), transform, sv, out.joints[0].double().numpy(),
+                    np.asarray(faces, np.int64), flagged, reason, metrics, tight_vertices=fv)
 
 
 def distance_flag(mean_mm: float, p95_mm: float, max_mean_mm: float, max_p95_mm: float, what: str
