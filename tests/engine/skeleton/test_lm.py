@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 import torch
 
 from intus.engine.skeleton.lm import levenberg_marquardt, limited_step, torch_threads
@@ -53,8 +54,9 @@ def test_torch_threads_restores_the_thread_count():
     assert torch.get_num_threads() == old
 
 
-def test_limited_step_minimises_the_model_with_the_exact_limit_term():
-    rng = np.random.default_rng(4)
+@pytest.mark.parametrize("seed", [4, 9])
+def test_limited_step_minimises_the_model_with_the_exact_limit_term(seed):
+    rng = np.random.default_rng(seed)
     m = rng.normal(size=(8, 8))
     a = m @ m.T + 0.5 * np.eye(8)
     g = rng.normal(size=8)
