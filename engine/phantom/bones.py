@@ -34,7 +34,7 @@ this rough placement cannot create bone outside the skin.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from functools import lru_cache
 from typing import Any, Sequence
 
@@ -277,20 +277,14 @@ def merge_meshes(meshes: Sequence[Mesh], name: str, color: tuple[int, int, int] 
 # -- the skeleton-in-body (default) ------------------------------------------------------------
 #: provenance note of the default bone placement
 SKELETON_PLACEMENT = ("skeleton-in-body: the BSM (Rajagopal 2015 bones) placed in the subject's rest body "
-                      "from Anny landmarks (engine.skeleton.placement), posed by the rig fit to the lying "
+                      "from Anny landmarks (engine.skeleton.placement), corrected by the skeleton learned from "
+                      "ANSUR II (engine.skeleton.learned), posed by the rig fit to the lying "
                       "body (engine.skeleton.fit), with ANSUR II bone-length residuals "
                       "(engine.phantom.bones.skeleton_bones_in_body)")
 #: ANSUR II bony quantities drawn as residuals (names of SubjectSkeleton.measurements_mm)
 RESIDUAL_QUANTITIES = ("femur", "tibia", "humerus", "forearm", "biacromial", "bicristal")
 #: residuals are drawn from the conditional normal, each clipped to this many SDs
 RESIDUAL_CLIP_SD = 3.0
-#: the bodies of each length segment (scaled together about the proximal joint) and its end joints
-_LENGTH_SEGMENTS = {
-    "femur": (("femur",), "hip", "walker_knee"),
-    "tibia": (("tibia",), "walker_knee", "ankle"),
-    "humerus": (("humerus",), "acromial", "elbow"),
-    "forearm": (("ulna", "radius"), "elbow", "radius_hand"),
-}
 
 
 def _ansur_bony(sex: str) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
@@ -337,13 +331,6 @@ def draw_bone_residuals(sex: str, rng: np.random.Generator, count: int | None = 
     return r
 
 
-def _affine_about(point: NDArray, axis: NDArray, k: float) -> tuple[NDArray, NDArray]:
-    """(A, b) of x -> A x + b: scale by ``k`` along unit ``axis`` about ``point``."""
-    u = axis / np.linalg.norm(axis)
-    a = np.eye(3) + (k - 1.0) * np.outer(u, u)
-    return a, point - a @ point
-
-
 def apply_bone_residuals(skeleton, residuals_mm: dict[str, float]):  # type: ignore[no-untyped-def]
     """A copy of the skeleton whose ANSUR measurements differ by ``residuals_mm`` (see
     :func:`_stretched`; a segment's stretch covers only part of some measurements -- the
@@ -360,111 +347,10 @@ def apply_bone_residuals(skeleton, residuals_mm: dict[str, float]):  # type: ign
 
 
 def _stretched(skeleton, residuals_mm: dict[str, float]):  # type: ignore[no-untyped-def]
-    """A copy of a :class:`~engine.skeleton.placement.SubjectSkeleton` whose bones carry the
-    residuals (mm, :data:`RESIDUAL_QUANTITIES`), as per-segment scale factors ``(L + r) / L``
-    (``L`` the skeleton's own :meth:`~engine.skeleton.placement.SubjectSkeleton.measurements_mm`):
+    """:func:`engine.skeleton.shape.stretch_skeleton` (imported here: torch loads with it)."""
+    from ..skeleton.shape import stretch_skeleton
 
-    * femur, tibia (with the fibula, one body), humerus, forearm (ulna and radius): stretched along the
-      proximal -> distal joint axis (at the rest pose) about the proximal joint, both sides;
-      the joints below follow (the knee moves with the femur, the foot with the tibia, ...);
-    * bicristal breadth: the pelvis (bones, hip joints and bony points) stretched laterally
-      about its mid-plane;
-    * bi-acromial breadth: each scapula (with the arm below it) moved sideways by ``r / 2``.
-    """
-    import torch
-
-    from ..skeleton.bsm import BsmMesh, BsmModel
-    from ..skeleton.kinematics import ConstantCurvatureJoint, KinematicTree, fk
-    from ..skeleton.placement import SubjectSkeleton
-
-    tree: KinematicTree = skeleton.tree
-    names = tree.body_names
-    meas = skeleton.measurements_mm()
-    res = fk(tree, torch.as_tensor(skeleton.q_rest[None], dtype=torch.float64))
-    world = res.transforms[0].numpy()
-    centres = {n: res.joint_centres[0, i].numpy() for i, n in enumerate(res.joint_names)}
-    # per body: an affine map (model frame at rest) applied to its meshes, bony points and child joints
-    maps: dict[int, tuple[NDArray, NDArray]] = {}
-    for key, (bodies, prox, dist) in _LENGTH_SEGMENTS.items():
-        k = (meas[key] + residuals_mm.get(key, 0.0)) / meas[key]
-        for s in ("r", "l"):
-            a, b = _affine_about(centres[f"{prox}_{s}"], centres[f"{dist}_{s}"] - centres[f"{prox}_{s}"], k)
-            for body in bodies:
-                maps[names.index(f"{body}_{s}")] = (a, b)
-    pel = names.index("pelvis")
-    bony = skeleton.bony_points()
-    k = (meas["bicristal"] + residuals_mm.get("bicristal", 0.0)) / meas["bicristal"]
-    mid = 0.5 * (bony["iliocristale_r"] + bony["iliocristale_l"])
-    maps[pel] = _affine_about(mid, bony["iliocristale_r"] - bony["iliocristale_l"], k)
-    lateral = bony["acromion_r"] - bony["acromion_l"]
-    lateral /= np.linalg.norm(lateral)
-    shift = {s: sg * 0.5e-3 * residuals_mm.get("biacromial", 0.0) * lateral for s, sg in (("r", 1.0), ("l", -1.0))}
-
-    def local(i: int) -> tuple[NDArray, NDArray]:
-        """The body's map in its own frame at rest: x_local -> A x_local + b."""
-        a, b = maps[i]
-        t = world[i]
-        r, p = t[:3, :3], t[:3, 3]
-        return r.T @ a @ r, r.T @ (a @ p + b - p)
-
-    x_pf = tree.parent_offsets.copy()
-    for j, p in enumerate(tree.parents):
-        if p in maps:
-            a, b = local(p)
-            x_pf[j, :3, 3] = a @ x_pf[j, :3, 3] + b
-        if names[j] in ("scapula_r", "scapula_l"):
-            r_p = world[p][:3, :3]
-            x_pf[j, :3, 3] += r_p.T @ shift[names[j][-1]]
-    # the legs' change moves the feet (their bones lie within ~20 mm of the sole): given the
-    # stature, longer legs mean a shorter trunk, so the pelvis is moved by the mean ankle shift
-    # the other way and the lumbar arc takes up the difference -- feet, thorax, arms and head
-    # stay where the body has them
-    joints = list(tree.joints)
-    spine = dict(skeleton.model.spine)
-    ankle = {}
-    for s in ("r", "l"):
-        a_f, b_f = maps[names.index(f"femur_{s}")]
-        knee = a_f @ centres[f"walker_knee_{s}"] + b_f
-        a_t, b_t = maps[names.index(f"tibia_{s}")]
-        ankle[s] = knee + a_t @ (centres[f"ankle_{s}"] - centres[f"walker_knee_{s}"])
-    delta = 0.5 * ((ankle["r"] - centres["ankle_r"]) + (ankle["l"] - centres["ankle_l"]))  # m, model frame
-    root = tree.parents.index(-1)
-    x_pf[root, :3, 3] -= delta
-    i_lum = names.index("lumbar_body")
-    lum = joints[i_lum]
-    if isinstance(lum, ConstantCurvatureJoint):
-        base = world[tree.parents[i_lum]] @ tree.parent_offsets[i_lum]
-        chord = centres["lumbar_spine"] - base[:3, 3]  # L5/S1 -> T12/L1
-        d = float(np.linalg.norm(chord))
-        new_len = lum.length * max(d - float(-delta @ (chord / d)), 0.3 * d) / d
-        joints[i_lum] = ConstantCurvatureJoint(lum.indices, new_len)
-        for key, seg in spine.items():
-            if seg.body == "lumbar_body":
-                spine[key] = replace(seg, length=new_len)
-    new_tree = KinematicTree(
-        name=tree.name, body_names=list(names), joint_names=list(tree.joint_names), parents=list(tree.parents),
-        parent_offsets=x_pf, child_offsets=tree.child_offsets.copy(), joints=joints,
-        coordinate_names=list(tree.coordinate_names), ranges=tree.ranges.copy(), defaults=tree.defaults.copy(),
-        dependent_names=list(tree.dependent_names), dependent=list(tree.dependent))
-    meshes = []
-    for m in skeleton.model.meshes:
-        i = names.index(m.body)
-        v = m.vertices
-        if i in maps and m.segment is None:
-            a, b = local(i)
-            v = v @ a.T + b
-        meshes.append(BsmMesh(m.name, m.body, v, m.faces, m.segment, m.level))
-    new_bony = {}
-    for kname, (body, p) in skeleton.bony.items():
-        i = names.index(body)
-        if i in maps:
-            a, b = local(i)
-            p = a @ p + b
-        new_bony[kname] = (body, p)
-    model = BsmModel(skeleton.model.source, new_tree, spine, skeleton.model.scapulae, meshes,
-                     dict(skeleton.model.rest_in_torso))
-    return SubjectSkeleton(model, skeleton.q_rest.copy(), skeleton.world, dict(skeleton.scales), skeleton.centres,
-                           new_bony, skeleton.ik_residual_mm)
+    return stretch_skeleton(skeleton, residuals_mm)
 
 
 @dataclass

@@ -116,13 +116,39 @@ def _target_array(target: Any) -> NDArray[np.float64]:
     return v
 
 
+#: the proximal joint of the segment that ends at each pose-robust joint (None: the pelvis)
+_SEGMENT_PARENT = {**{f"hip_{s}": None for s in "rl"}, **{f"walker_knee_{s}": f"hip_{s}" for s in "rl"},
+                   **{f"ankle_{s}": f"walker_knee_{s}" for s in "rl"}, **{f"elbow_{s}": f"acromial_{s}" for s in "rl"},
+                   **{f"radius_hand_{s}": f"elbow_{s}" for s in "rl"}}
+
+
 def regressed_joints(rig: Rig, target_vertices_mm: NDArray) -> dict[str, NDArray[np.float64]]:
-    """Pose-robust joint centres (world LPS mm) of a target mesh of the rig's topology."""
+    """Pose-robust joint centres (world LPS mm) of a target mesh of the rig's topology.
+
+    For a learned skeleton (:mod:`engine.skeleton.learned`), whose joints sit off the rule
+    centres regressed on its rest body by its shape correction, each joint takes that rest
+    offset, turned as its segment turned (the proximal joint -> joint direction; the ISB
+    pelvis frame for the hips), so that the targets stay the skeleton's own joints."""
     if rig.landmarks is None:
         return {}
-    jc = joint_centres(rig.landmarks.as_dict(target_vertices_mm), translation_mm=rig.skeleton.world.translation_mm)
-    world = jc.world_mm(rig.skeleton.world.translation_mm)
-    return {k: world[k] for k in POSE_ROBUST_JOINTS}
+    sk = rig.skeleton
+    t_mm = sk.world.translation_mm
+    jc = joint_centres(rig.landmarks.as_dict(target_vertices_mm), translation_mm=t_mm)
+    if getattr(sk, "placement", "rules") == "rules":
+        world = jc.world_mm(t_mm)
+        return {k: world[k] for k in POSE_ROBUST_JOINTS}
+    from .geometry import opensim_to_lps
+    from .placement import rotation_between
+
+    own = sk.rest_frames()[1]  # the skeleton's rest joints (model frame, m)
+    rest = sk.centres.joints  # the rule centres of its rest body
+    turn_pelvis = jc.pelvis[:3, :3] @ sk.centres.pelvis[:3, :3].T
+    out = {}
+    for k in POSE_ROBUST_JOINTS:
+        parent = _SEGMENT_PARENT[k]
+        turn = turn_pelvis if parent is None else rotation_between(rest[k] - rest[parent], jc.joints[k] - jc.joints[parent])
+        out[k] = opensim_to_lps(jc.joints[k] + turn @ (own[k] - rest[k]), t_mm)
+    return out
 
 
 def _initial_q(rig: Rig, target: NDArray, correspondence: bool) -> NDArray[np.float64]:

@@ -82,15 +82,16 @@ import torch
 from numpy.typing import NDArray
 
 from ..body.model import WorldTransform
-from ..errors import ModelError
+from ..errors import InputError, ModelError
 from ..mesh import Mesh
 from .bsm import POSE_DOF, BsmMesh, BsmModel, SpineSegment, ScapulaJoint, default_bsm
 from .functions import MultiplierFunction
 from .geometry import MODEL_TO_MM, OPENSIM_TO_LPS, lps_to_opensim, opensim_to_lps
-from .kinematics import (ConstantCurvatureJoint, EllipsoidJoint, JointMotion, KinematicTree,
+from .kinematics import (CompiledTree, ConstantCurvatureJoint, EllipsoidJoint, JointMotion, KinematicTree,
                          SpatialJoint, fk)
 from .landmarks import LandmarkSet
 from .lm import LMResult, levenberg_marquardt, torch_threads
+from .shape import measure_bony
 
 #: soft-tissue thickness (mm) between a skin landmark and the bone under it; see the module docstring
 SOFT_TISSUE_MM: dict[str, float] = {
@@ -166,67 +167,17 @@ class GenericSkeleton:
 
 
 def _pick_bony(bsm: BsmModel) -> tuple[dict, dict]:
-    """Bony landmarks on the BSM meshes (rules in the model frame at q = 0, +X anterior,
-    +Y up, +Z right); left-side points are picked with the lateral direction mirrored."""
-    q0 = torch.zeros(1, len(POSE_DOF), dtype=torch.float64)
-    posed = {m.name: (m, p[0].numpy()) for m, p in zip(bsm.meshes, bsm.pose_meshes(q0))}
-    res = bsm.fk(q0)
-    out: dict[str, tuple[str, NDArray]] = {}
-    rest: dict[str, NDArray] = {}
+    """Bony landmarks on the BSM meshes: the vertex sets of :mod:`engine.skeleton.bony`
+    (``resources/skeleton/bony_landmarks.json``), as ``{name: (body, point in the body frame)}``
+    and ``{name: point in the model frame at q = 0}`` (m)."""
+    from .bony import landmark_points
 
-    def put(name: str, mesh: str, p: NDArray) -> None:
-        body = posed[mesh][0].body
+    out = landmark_points(bsm)
+    res = bsm.fk(torch.zeros(1, len(POSE_DOF), dtype=torch.float64))
+    rest = {}
+    for name, (body, p) in out.items():
         t = res.body(body)[0].numpy()
-        out[name] = (body, np.linalg.inv(t) @ np.r_[p, 1.0])
-        out[name] = (body, out[name][1][:3])
-        rest[name] = np.asarray(p, float)
-
-    for s in ("r", "l"):
-        sg = 1.0 if s == "r" else -1.0
-        pel = posed[f"{s}_pelvis"][1]
-        up = pel[pel[:, 1] > 0.94]
-        put(f"ASIS_{s}", f"{s}_pelvis", up[np.argmax(up[:, 0])])
-        put(f"PSIS_{s}", f"{s}_pelvis", up[np.argmin(up[:, 0])])
-        put(f"iliocristale_{s}", f"{s}_pelvis", pel[np.argmax(sg * pel[:, 2])])
-        fem = posed[f"{s}_femur"][1]
-        prox = fem[fem[:, 1] > 0.78]
-        gt = prox[np.argmax(sg * prox[:, 2])]
-        put(f"trochanter_{s}", f"{s}_femur", gt)
-        band = prox[sg * prox[:, 2] > sg * gt[2] - 0.012]
-        put(f"trochanterion_{s}", f"{s}_femur", band[np.argmax(band[:, 1])])
-        dist = fem[fem[:, 1] < 0.5]
-        put(f"femoral_epicondyle_lat_{s}", f"{s}_femur", dist[np.argmax(sg * dist[:, 2])])
-        put(f"femoral_epicondyle_med_{s}", f"{s}_femur", dist[np.argmin(sg * dist[:, 2])])
-        tib = posed[f"{s}_tibia"][1]
-        prox = tib[tib[:, 1] > 0.39]
-        band = prox[sg * prox[:, 2] < (sg * prox[:, 2]).min() + 0.01]
-        put(f"tibiale_{s}", f"{s}_tibia", band[np.argmax(band[:, 1])])
-        fib = posed[f"{s}_fibula"][1]
-        low = fib[fib[:, 1] < 0.15]
-        put(f"malleolus_lat_{s}", f"{s}_fibula", low[np.argmax(sg * low[:, 2])])
-        low = tib[tib[:, 1] < 0.15]
-        put(f"malleolus_med_{s}", f"{s}_tibia", low[np.argmin(sg * low[:, 2])])
-        foot = posed[f"{s}_foot"][1]
-        put(f"heel_{s}", f"{s}_foot", foot[np.argmin(foot[:, 0])])
-        toes = posed[f"{s}_bofoot"][1]
-        put(f"toe_{s}", f"{s}_bofoot", toes[np.argmax(toes[:, 0])])
-        sc = posed[f"scapula_{s}"][1]
-        put(f"acromion_{s}", f"scapula_{s}", sc[np.argmax(sg * sc[:, 2])])
-        hum = posed[f"humerus_{s}v"][1]
-        low = hum[hum[:, 1] < 1.12]
-        put(f"humeral_epicondyle_lat_{s}", f"humerus_{s}v", low[np.argmax(sg * low[:, 2])])
-        put(f"humeral_epicondyle_med_{s}", f"humerus_{s}v", low[np.argmin(sg * low[:, 2])])
-        rad = posed[f"radius_{s}v"][1]
-        top = rad[rad[:, 1] > rad[:, 1].max() - 0.015]
-        put(f"radiale_{s}", f"radius_{s}v", top[np.argmax(sg * top[:, 2])])
-        put(f"radial_styloid_{s}", f"radius_{s}v", rad[np.argmin(rad[:, 1])])
-        uln = posed[f"ulna_{s}v"][1]
-        put(f"ulnar_styloid_{s}", f"ulna_{s}v", uln[np.argmin(uln[:, 1])])
-        m3 = posed[f"metacarpal3_{s}vs"][1]
-        end = m3[np.argmin(m3[:, 1])]
-        put(f"MCP3_{s}", f"metacarpal3_{s}vs", m3[np.linalg.norm(m3 - end, axis=1) < 0.008].mean(0))
-    skull = posed["hat_skull"][1]
-    put("skull_top", "hat_skull", skull[np.argmax(skull[:, 1])])
+        rest[name] = t[:3, :3] @ p + t[:3, 3]
     return out, rest
 
 
@@ -451,6 +402,10 @@ class SubjectSkeleton:
     bony: dict[str, tuple[str, NDArray[np.float64]]]
     ik_residual_mm: float = 0.0
     ik: dict[str, float | str] = field(default_factory=dict)
+    #: "rules" or "learned" (:mod:`engine.skeleton.learned`); ``shape_vector``: the learned
+    #: correction applied to the rule skeleton (None for the rules)
+    placement: str = "rules"
+    shape_vector: NDArray[np.float64] | None = None
 
     @property
     def tree(self) -> KinematicTree:
@@ -472,13 +427,30 @@ class SubjectSkeleton:
 
     def bony_points(self, q: Any = None) -> dict[str, NDArray[np.float64]]:
         """Bony landmarks (model frame, m) for tree coordinates ``q`` (default rest)."""
+        return self.rest_frames(q)[2]
+
+    def rest_frames(self, q: Any = None) -> tuple[NDArray[np.float64], dict[str, NDArray[np.float64]],
+                                                  dict[str, NDArray[np.float64]]]:
+        """Body transforms ``(n_bodies, 4, 4)``, joint centres ``{joint: (3,)}`` and bony
+        landmarks ``{name: (3,)}`` (model frame, m) for tree coordinates ``q`` (default rest),
+        by the vectorised forward kinematics (:class:`~engine.skeleton.kinematics.CompiledTree`,
+        compiled once per skeleton)."""
+        from .kinematics import CompiledTree
+
+        ct = self.__dict__.get("_compiled")
+        if ct is None or ct.tree is not self.tree:
+            ct = self.__dict__["_compiled"] = CompiledTree(self.tree)
         qt = torch.as_tensor(self.q_rest if q is None else q, dtype=torch.float64).reshape(1, -1)
-        res = fk(self.tree, qt)
+        with torch.no_grad():
+            tr, c = ct(qt)
+        world = tr[0].numpy()
+        centres = {n: c[0, i].numpy() for i, n in enumerate(self.tree.joint_names)}
+        index = {n: i for i, n in enumerate(self.tree.body_names)}
         out = {}
         for k, (body, p) in self.bony.items():
-            t = res.body(body)[0].numpy()
+            t = world[index[body]]
             out[k] = t[:3, :3] @ p + t[:3, 3]
-        return out
+        return world, centres, out
 
     def bone_meshes(self, q: Any = None) -> list[Mesh]:
         """Posed bone meshes in world LPS mm (default: rest pose)."""
@@ -491,16 +463,7 @@ class SubjectSkeleton:
         femur = trochanterion - lateral femoral epicondyle height, tibia = tibiale - lateral
         malleolus height, humerus = acromion-radiale, forearm = radiale-stylion, bi-acromial
         and bicristal breadth (right side for the limbs)."""
-        p = self.bony_points(q)
-        s = "r"
-        return {
-            "femur": 1000 * float(p[f"trochanterion_{s}"][1] - p[f"femoral_epicondyle_lat_{s}"][1]),
-            "tibia": 1000 * float(p[f"tibiale_{s}"][1] - p[f"malleolus_lat_{s}"][1]),
-            "humerus": 1000 * float(np.linalg.norm(p[f"acromion_{s}"] - p[f"radiale_{s}"])),
-            "forearm": 1000 * float(np.linalg.norm(p[f"radiale_{s}"] - p[f"radial_styloid_{s}"])),
-            "biacromial": 1000 * float(np.linalg.norm(p["acromion_r"] - p["acromion_l"])),
-            "bicristal": 1000 * float(np.linalg.norm(p["iliocristale_r"] - p["iliocristale_l"])),
-        }
+        return measure_bony(self.bony_points(q))
 
 
 def _clamp(x: float) -> float:
@@ -738,8 +701,7 @@ def _ik_problem(tree: KinematicTree, g: GenericSkeleton, jc: JointCentres, scale
     w = {k: float(np.sqrt(v)) for k, v in _IK_WEIGHTS.items()}
     prior = torch.as_tensor([w["neutral" if c.startswith(_IK_NEUTRAL) else "prior"] for c in POSE_DOF], dtype=dt)
 
-    from .rig import CompiledTree  # vectorised fk (rig imports this module)
-    fast = CompiledTree(tree)
+    fast = CompiledTree(tree)  # vectorised fk
 
     def residuals(q: torch.Tensor) -> torch.Tensor:
         b = q.shape[0]
@@ -791,14 +753,35 @@ def _initial_pose(tree: KinematicTree, jc: JointCentres, g: GenericSkeleton) -> 
     return q
 
 
+#: the skeleton placements :func:`place_skeleton` offers
+PLACEMENTS = ("learned", "rules")
+
+
 def place_skeleton(rest_vertices_mm: Any, landmarks: LandmarkSet, generic: GenericSkeleton | None = None,
-                   translation_mm: Any = (0.0, 0.0, 0.0), ik_iterations: int = 60) -> SubjectSkeleton:
+                   translation_mm: Any = (0.0, 0.0, 0.0), ik_iterations: int = 60,
+                   skeleton: str = "learned") -> SubjectSkeleton:
     """Place, scale and orient the BSM inside a body given its rest surface ``(N, 3)``
     (world LPS mm) and the landmark definitions of its topology. ``translation_mm`` is where
-    the model-frame origin lies in the world (the default puts both origins together)."""
+    the model-frame origin lies in the world (the default puts both origins together).
+    ``skeleton``: ``"learned"`` (default) corrects the rule-based skeleton by the model
+    learned from ANSUR II (:func:`engine.skeleton.learned.learned_skeleton`); ``"rules"``
+    keeps the rule-based placement described in the module docstring."""
+    if skeleton not in PLACEMENTS:
+        raise InputError(f"unknown skeleton placement {skeleton!r}: use one of {', '.join(PLACEMENTS)}")
     g = generic or generic_skeleton()
     v = np.asarray(rest_vertices_mm, dtype=np.float64)
-    jc = joint_centres(landmarks.as_dict(v), g, translation_mm)
+    skin = landmarks.as_dict(v)
+    sk = _place_rules(v, skin, g, translation_mm, ik_iterations)
+    if skeleton == "learned":
+        from .learned import learned_skeleton
+
+        sk = learned_skeleton(sk, v, skin)
+    return sk
+
+
+def _place_rules(v: NDArray, skin: Mapping[str, Any], g: GenericSkeleton, translation_mm: Any,
+                 ik_iterations: int) -> SubjectSkeleton:
+    jc = joint_centres(skin, g, translation_mm)
     scales = bone_scales(jc, g)
     scaled = _scaled_tree(g, scales)
     q_rest, rms, ik = _ik(scaled, g, jc, scales, _initial_pose(scaled, jc, g), ik_iterations)

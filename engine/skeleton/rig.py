@@ -32,7 +32,7 @@ from ..errors import ModelError
 from ..mesh import Mesh
 from .bsm import POSE_DOF, ROOT_TRANSLATION
 from .geometry import MODEL_TO_MM
-from .kinematics import fk
+from .kinematics import CompiledTree, fk  # noqa: F401  (CompiledTree: also importable from here)
 from .landmarks import LandmarkSet, landmarks_for
 from .placement import GenericSkeleton, SubjectSkeleton, place_skeleton
 
@@ -258,11 +258,12 @@ def _as_q(q: Any) -> NDArray[np.float64] | None:
 
 
 def build_rig(model: Any, shape: Any = None, landmarks: LandmarkSet | None = None,
-              generic: GenericSkeleton | None = None, ik_iterations: int = 60) -> Rig:
+              generic: GenericSkeleton | None = None, ik_iterations: int = 60, skeleton: str = "learned") -> Rig:
     """The rig of ``shape`` (body-model shape ``(1, S)`` or ``{name: value}``; default the
     model's default shape). The rest surface is the body in its zero pose placed by the
     model's native transform (LPS mm); the skeleton's model-frame origin is the world
-    origin."""
+    origin. ``skeleton``: the placement (:func:`~engine.skeleton.placement.place_skeleton`:
+    ``"learned"``, the default, or ``"rules"``)."""
     if isinstance(shape, Mapping):
         shape_t = model.shape_from_dict(dict(shape))
     elif shape is None:
@@ -273,7 +274,7 @@ def build_rig(model: Any, shape: Any = None, landmarks: LandmarkSet | None = Non
     with torch.no_grad():
         out = model(shape_t, model.zero_pose())
     rest = out.vertices[0].double().numpy()
-    sk = place_skeleton(rest, lms, generic, ik_iterations=ik_iterations)
+    sk = place_skeleton(rest, lms, generic, ik_iterations=ik_iterations, skeleton=skeleton)
     w = skin_weights(model, sk, rest)
     return Rig(sk, rest, np.asarray(model.faces, np.int64), w, lms, model.name, model.shape_to_dict(shape_t))
 
@@ -291,207 +292,3 @@ def rig_vertex_subset(rig: Rig, count: int, seed: int = 0) -> NDArray[np.int64]:
         k = max(8, int(round(count * len(idx) / n)))
         out.append(rng.choice(idx, size=min(k, len(idx)), replace=False))
     return np.sort(np.concatenate(out))
-
-
-
-# -- fast forward kinematics ---------------------------------------------------------------
-def _reduce(fn: Any, scale: float = 1.0) -> tuple:
-    """A coordinate function as ('const', v) | ('lin', slope, intercept) |
-    ('spline', xs, ys, b, c, d, scale) | ('call', fn, scale)."""
-    from .functions import (Constant, LinearFunction, MultiplierFunction, NaturalCubicSpline,
-                            PiecewiseLinearFunction, SimmSpline)
-    if isinstance(fn, MultiplierFunction):
-        return _reduce(fn.function, scale * float(fn.scale))
-    if isinstance(fn, Constant):
-        return ("const", scale * float(fn.value))
-    if isinstance(fn, LinearFunction):
-        return ("lin", scale * float(fn.slope), scale * float(fn.intercept))
-    if isinstance(fn, (SimmSpline, NaturalCubicSpline, PiecewiseLinearFunction)):
-        return ("spline", *fn._coef, scale)  # type: ignore[attr-defined]
-    return ("call", fn, scale)
-
-
-class CompiledTree:
-    """Forward kinematics of a :class:`~engine.skeleton.kinematics.KinematicTree`, vectorised
-    over joints: the same result as :func:`~engine.skeleton.kinematics.fk` (transforms and
-    joint centres, model frame, m) in a fraction of the time, for fitting. Spatial joints'
-    rotations and translations are evaluated for all joints at once (linear functions and
-    splines each in one batched call), the tree is composed level by level; the spine and
-    scapula joints use their own motion."""
-
-    def __init__(self, tree: Any) -> None:
-        from .kinematics import SpatialJoint, _skew
-        self.tree = tree
-        n = len(tree.body_names)
-        self.spatial = [i for i, j in enumerate(tree.joints) if isinstance(j, SpatialJoint)]
-        self.other = [i for i in range(n) if i not in self.spatial]
-        slots_static = np.tile(np.eye(3), (3 * len(self.spatial), 1, 1))
-        lin, spl, calls = [], [], []  # rotation slots: (slot, coord, slope, intercept) ...
-        t_static = np.zeros((len(self.spatial), 3))
-        t_lin, t_spl, t_calls = [], [], []
-        splines: list[tuple] = []
-        for k, i in enumerate(self.spatial):
-            joint = tree.joints[i]
-            for r, a in enumerate(joint.axes[:3]):
-                slot = 3 * k + r
-                red = _reduce(a.function)
-                if a.index < 0 or red[0] == "const":
-                    slots_static[slot] = joint._static_r[r]
-                elif red[0] == "lin":
-                    lin.append((slot, a.index, red[1], red[2], a.axis))
-                elif red[0] == "spline":
-                    spl.append((slot, a.index, len(splines), a.axis))
-                    splines.append(red[1:])
-                else:
-                    calls.append((slot, a.index, red[1], red[2], a.axis))
-            t_static[k] = joint._static_t
-            for a in joint.axes[3:]:
-                red = _reduce(a.function)
-                if a.index < 0 or red[0] == "const":
-                    continue
-                if red[0] == "lin":
-                    t_lin.append((k, a.index, red[1], red[2], a.axis))
-                elif red[0] == "spline":
-                    t_spl.append((k, a.index, len(splines), a.axis))
-                    splines.append(red[1:])
-                else:
-                    t_calls.append((k, a.index, red[1], red[2], a.axis))
-        self._np = dict(slots_static=slots_static, lin=lin, spl=spl, calls=calls, t_static=t_static,
-                        t_lin=t_lin, t_spl=t_spl, t_calls=t_calls, splines=splines)
-        self._skew = _skew
-        depth: list[int] = []
-        for p in tree.parents:
-            depth.append(0 if p < 0 else depth[p] + 1)
-        self.levels = [[i for i in range(n) if depth[i] == d] for d in range(max(depth) + 1)]
-        self._cache: dict = {}
-
-    def _consts(self, dtype: torch.dtype) -> dict[str, Any]:
-        if dtype in self._cache:
-            return self._cache[dtype]
-        kw = {"dtype": dtype}
-        d = self._np
-        sk = self._skew
-
-        def axes(rows: list, col: int) -> tuple[torch.Tensor, torch.Tensor]:
-            k = np.array([sk(r[col]) for r in rows]).reshape(-1, 3, 3)
-            return torch.as_tensor(k, **kw), torch.as_tensor(k @ k, **kw)
-
-        c: dict[str, Any] = {"R0": torch.as_tensor(d["slots_static"], **kw), "t0": torch.as_tensor(d["t_static"], **kw)}
-        lin = d["lin"]
-        c["lin_slot"] = torch.as_tensor([r[0] for r in lin], dtype=torch.long)
-        c["lin_q"] = torch.as_tensor([r[1] for r in lin], dtype=torch.long)
-        c["lin_a"] = torch.as_tensor([r[2] for r in lin], **kw)
-        c["lin_b"] = torch.as_tensor([r[3] for r in lin], **kw)
-        c["lin_K"], c["lin_K2"] = axes(lin, 4)
-        spl = d["spl"]
-        c["spl_slot"] = torch.as_tensor([r[0] for r in spl], dtype=torch.long)
-        c["spl_q"] = torch.as_tensor([r[1] for r in spl], dtype=torch.long)
-        c["spl_id"] = torch.as_tensor([r[2] for r in spl], dtype=torch.long)
-        c["spl_K"], c["spl_K2"] = axes(spl, 3)
-        for key in ("t_lin", "t_spl"):
-            rows = d[key]
-            c[key + "_joint"] = torch.as_tensor([r[0] for r in rows], dtype=torch.long)
-            c[key + "_q"] = torch.as_tensor([r[1] for r in rows], dtype=torch.long)
-            c[key + "_axis"] = torch.as_tensor(np.array([r[-1] for r in rows]).reshape(-1, 3), **kw)
-        c["t_lin_a"] = torch.as_tensor([r[2] for r in d["t_lin"]], **kw)
-        c["t_lin_b"] = torch.as_tensor([r[3] for r in d["t_lin"]], **kw)
-        c["t_spl_id"] = torch.as_tensor([r[2] for r in d["t_spl"]], dtype=torch.long)
-        # spline table, padded with knots that continue the end line
-        sp = d["splines"]
-        if sp:
-            m = max(len(s[0]) for s in sp) + 1
-            tab = np.zeros((5, len(sp), m))
-            scales = np.zeros(len(sp))
-            for j, (xs, ys, b, cc, dd, scale) in enumerate(sp):
-                k = len(xs)
-                tab[0, j, :k], tab[1, j, :k], tab[2, j, :k], tab[3, j, :k], tab[4, j, :k] = xs, ys, b, cc, dd
-                extra = xs[-1] + 1e6 * np.arange(1, m - k + 1)
-                tab[0, j, k:] = extra
-                tab[1, j, k:] = ys[-1] + b[-1] * (extra - xs[-1])
-                tab[2, j, k:] = b[-1]
-                tab[2, j, k - 1] = b[-1]  # beyond the last knot: the end slope, linear
-                tab[3, j, k - 1] = tab[4, j, k - 1] = 0.0
-                scales[j] = scale
-            c["tab"] = torch.as_tensor(tab, **kw)
-            c["tab_scale"] = torch.as_tensor(scales, **kw)
-            c["tab_x0"] = c["tab"][0, :, 0]
-            c["tab_b0"] = c["tab"][2, :, 0]
-            c["tab_y0"] = c["tab"][1, :, 0]
-        t = self.tree
-        c["P"] = torch.as_tensor(t.parent_offsets, **kw)
-        c["Cinv"] = torch.as_tensor(np.linalg.inv(t.child_offsets), **kw)
-        c["C_t"] = torch.as_tensor(t.child_offsets[:, :3, 3], **kw)
-        c["spatial"] = torch.as_tensor(self.spatial, dtype=torch.long)
-        self._cache[dtype] = c
-        return c
-
-    def _splines(self, c: dict, x: torch.Tensor, ids: torch.Tensor) -> torch.Tensor:
-        """Evaluate splines ``ids`` at ``x`` (B, len(ids))."""
-        tab = c["tab"][:, ids]  # (5, S, m)
-        xs = tab[0]
-        k = torch.searchsorted(xs, x.detach().T.contiguous(), right=True).T - 1  # (B, S)
-        k = k.clamp(0, xs.shape[1] - 2)
-        g = lambda row: torch.gather(row.expand(x.shape[0], -1, -1), 2, k[..., None])[..., 0]  # noqa: E731
-        dx = x - g(tab[0])
-        inside = g(tab[1]) + dx * (g(tab[2]) + dx * (g(tab[3]) + dx * g(tab[4])))
-        x0 = c["tab_x0"][ids]
-        below = c["tab_y0"][ids] + (x - x0) * c["tab_b0"][ids]
-        return c["tab_scale"][ids] * torch.where(x < x0, below, inside)
-
-    def __call__(self, q: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """``q`` (B, n) -> (transforms (B, n_bodies, 4, 4), joint centres (B, n_bodies, 3))."""
-        from .kinematics import homogeneous
-        tree = self.tree
-        c = self._consts(q.dtype)
-        d = self._np
-        qf = tree.expand(q)
-        b = q.shape[0]
-        eye = torch.eye(3, dtype=q.dtype)
-        rot = c["R0"].expand(b, -1, -1, -1).clone()
-        if len(c["lin_slot"]):
-            ang = qf[:, c["lin_q"]] * c["lin_a"] + c["lin_b"]
-            s, co = torch.sin(ang)[..., None, None], (1 - torch.cos(ang))[..., None, None]
-            rot[:, c["lin_slot"]] = eye + s * c["lin_K"] + co * c["lin_K2"]
-        if len(c["spl_slot"]):
-            ang = self._splines(c, qf[:, c["spl_q"]], c["spl_id"])
-            s, co = torch.sin(ang)[..., None, None], (1 - torch.cos(ang))[..., None, None]
-            rot[:, c["spl_slot"]] = eye + s * c["spl_K"] + co * c["spl_K2"]
-        for slot, qi, fn, scale, axis in d["calls"]:
-            ang = scale * fn.torch(qf[:, qi])
-            k = torch.as_tensor(self._skew(axis), dtype=q.dtype)
-            rot[:, slot] = eye + torch.sin(ang)[:, None, None] * k + (1 - torch.cos(ang))[:, None, None] * (k @ k)
-        r = rot[:, 0::3] @ rot[:, 1::3] @ rot[:, 2::3]  # (B, n_spatial, 3, 3)
-        t = c["t0"].expand(b, -1, -1)
-        terms = []
-        if len(c["t_lin_joint"]):
-            val = qf[:, c["t_lin_q"]] * c["t_lin_a"] + c["t_lin_b"]
-            terms.append((c["t_lin_joint"], val[..., None] * c["t_lin_axis"]))
-        if len(c["t_spl_joint"]):
-            val = self._splines(c, qf[:, c["t_spl_q"]], c["t_spl_id"])
-            terms.append((c["t_spl_joint"], val[..., None] * c["t_spl_axis"]))
-        for k, qi, fn, scale, axis in d["t_calls"]:
-            terms.append((torch.as_tensor([k]), (scale * fn.torch(qf[:, qi]))[:, None, None]
-                          * torch.as_tensor(axis, dtype=q.dtype)))
-        for idx, val in terms:
-            t = t.index_add(1, idx, val)
-        xj_sp = homogeneous(r.reshape(-1, 3, 3), t.reshape(-1, 3)).reshape(b, -1, 4, 4)
-        n = len(tree.body_names)
-        xj = torch.zeros(b, n, 4, 4, dtype=q.dtype)
-        xj = xj.index_copy(1, c["spatial"], xj_sp)
-        for i in self.other:
-            xj = xj.index_copy(1, torch.as_tensor([i]), tree.joints[i].transform(qf)[:, None])
-        local = c["P"] @ xj @ c["Cinv"]  # (B, n, 4, 4)
-        world: list[torch.Tensor | None] = [None] * n
-        for lv in self.levels:
-            roots = [i for i in lv if tree.parents[i] < 0]
-            kids = [i for i in lv if tree.parents[i] >= 0]
-            for i in roots:
-                world[i] = local[:, i]
-            if kids:
-                par = torch.stack([world[tree.parents[i]] for i in kids], 1)  # type: ignore[misc]
-                w = par @ local[:, kids]
-                for k, i in enumerate(kids):
-                    world[i] = w[:, k]
-        tw = torch.stack(world, 1)  # type: ignore[arg-type]
-        centres = (tw[..., :3, :3] @ c["C_t"][..., None])[..., 0] + tw[..., :3, 3]
-        return tw, centres

@@ -1,11 +1,11 @@
 """The ``skel`` predictor: place, scale and pose the BSM skeleton inside a fitted body.
 
-Input ``inputs["fitted_body"]`` (:func:`as_fitted_body` accepts each of these):
+Input ``inputs["fitted_body"]`` (kind ``body_fit``; :func:`as_fitted_body` accepts each of
+these):
 
-* a body fit of :mod:`engine.fitting` (``DxaFit``, ``PointFit``, ``MeshFit``, a
-  ``BodyFitResult``, or any object with ``model_name``, ``shape``, ``pose``, ``transform``,
-  ``translation_mm`` and optionally ``vertices``), or the folder one was saved to
-  (``fit.json`` + ``fit.npz``, as ``intus fit`` writes);
+* a :class:`~engine.fitting.base.BodyFit` (``DxaFit``, ``PointFit``, ``MeshFit``) or a
+  ``BodyFitResult`` wrapping one, or the folder one was saved to (``fit.json`` +
+  ``fit.npz``, as ``intus fit`` writes);
 * a dict with ``model`` (``"anny"``), ``shape`` (``{phenotype: value}``) and either
   ``vertices`` ((N, 3) LPS mm) or ``mesh`` (an :class:`engine.mesh.Mesh` of the fitted
   body), or ``pose`` ((J, 3) axis-angle), ``transform`` (a ``WorldTransform`` or its dict)
@@ -21,12 +21,14 @@ when the surface has the model's topology, nearest points otherwise). Outputs:
 ``skin`` (the rig's posed skin as a Mesh) and ``metrics`` (fit distances and times).
 :func:`export_result` writes them (``.osim`` + ``.mot`` + meshes).
 
-Published SKEL: with ``SkelPredictor(published_model="skel_male.pkl")`` or
+Published SKEL: with the setting ``model_file`` (:data:`MODEL_FILE`, "SKEL model file"; the
+GUI's skel settings), ``SkelPredictor(published_model="skel_male.pkl")`` or
 ``inputs["skel_model"]`` set, the user's SKEL pickle is run through ``body-models``
 (``pip install 'intus[skel-published]'``; :mod:`plugins.skel.published`). Given a
 ``fitted_body`` (any form above; its surface of any topology) SKEL is registered to the
-body's surface, with the Intus BSM joint centres of the same body (the path above; SKEL's
-24 bones carry BSM's names) as joint targets unless ``inputs["skel_joint_targets"]`` is
+body's surface, with the Intus BSM joint centres of the same body (the path above with the
+rule-based placement, whose joints follow that surface; SKEL's 24 bones carry BSM's names) as
+joint targets unless ``inputs["skel_joint_targets"]`` is
 given (``{bone: (3,) mm}``, or ``False`` for none); ``inputs["skel_vertices"]`` (N, 3)
 (+ ``skel_faces``) is fitted the same way, by vertex correspondence when it has SKEL's
 vertex count. Without a surface it is posed from ``inputs["skel_betas"]`` (10,),
@@ -49,8 +51,10 @@ import numpy as np
 from numpy.typing import NDArray
 
 from intus.engine.errors import InputError, ModelError
+from intus.engine.fitting.base import BodyFit
 from intus.engine.jobs import CancelToken, Progress
 from intus.engine.mesh import Mesh
+from intus.engine.predictors import ChoiceSetting, FileSetting
 
 
 @dataclass
@@ -80,13 +84,18 @@ def _load_fit_folder(folder: Path) -> Any:
 def as_fitted_body(obj: Any) -> FittedBody:
     """Normalise the accepted input forms (see the module docstring)."""
     from intus.engine.body.model import WorldTransform
+    from intus.engine.fitting.store import BodyFitResult
 
     if isinstance(obj, FittedBody):
         return obj
     if isinstance(obj, (str, Path)):
         obj = _load_fit_folder(Path(obj))
-    if hasattr(obj, "fit") and hasattr(obj, "metrics") and hasattr(obj.fit, "model_name"):
-        obj = obj.fit  # an engine.fitting.store.BodyFitResult
+    if isinstance(obj, BodyFitResult):
+        obj = obj.fit
+    if isinstance(obj, BodyFit):
+        return FittedBody(obj.model_name, dict(obj.shape), np.asarray(obj.vertices, float),
+                          np.asarray(obj.faces, np.int64), np.asarray(obj.pose, float), obj.transform,
+                          np.asarray(obj.translation_mm, float))
     if isinstance(obj, Mapping):
         d = dict(obj)
         model = str(d.get("model", d.get("model_name", "anny")))
@@ -104,10 +113,6 @@ def as_fitted_body(obj: Any) -> FittedBody:
                           None if faces is None else np.asarray(faces, np.int64),
                           None if d.get("pose") is None else np.asarray(d["pose"], float), tr,
                           np.asarray(d.get("translation_mm", np.zeros(3)), float))
-    if hasattr(obj, "shape") and hasattr(obj, "model_name"):
-        return FittedBody(str(obj.model_name), dict(obj.shape), getattr(obj, "vertices", None),
-                          getattr(obj, "faces", None), getattr(obj, "pose", None), getattr(obj, "transform", None),
-                          np.asarray(getattr(obj, "translation_mm", np.zeros(3)), float))
     raise InputError(f"cannot read a fitted body from a {type(obj).__name__}")
 
 
@@ -118,13 +123,47 @@ def _body_model(name: str) -> Any:
     return anny_model()
 
 
+def body_models_available() -> bool:
+    """Whether the ``body-models`` package (needed to *run* a published SKEL) is installed."""
+    import importlib.util
+
+    return importlib.util.find_spec("body_models") is not None
+
+
+def check_model_file(path: Path) -> str | None:
+    """The validator of the "SKEL model file" setting: ``path`` must be a SKEL pickle
+    (:func:`plugins.skel.published.validate_pickle`, read with the restricted unpickler;
+    ``InputError`` naming the file otherwise). Returns a warning when running it needs the
+    missing ``body-models`` package."""
+    from .published import INSTALL_HINT, validate_pickle
+
+    validate_pickle(path)
+    if not body_models_available():
+        return f"{path.name} is set as the SKEL model, but running it needs the body-models package: {INSTALL_HINT}"
+    return None
+
+
+#: the published SKEL pickle (licensed, never shipped); unset: Intus's own BSM skeleton
+MODEL_FILE = FileSetting(
+    "model_file", "SKEL model file",
+    help="A published SKEL pickle (skel_male.pkl / skel_female.pkl) to run instead of Intus's own BSM skeleton",
+    filter="SKEL model (*.pkl);;All files (*)", validator=check_model_file, empty="Intus BSM skeleton")
+
+#: which Intus skeleton (engine.skeleton.placement.place_skeleton's ``skeleton``)
+SKELETON = ChoiceSetting(
+    "skeleton", "Skeleton placement",
+    help="Learned from ANSUR II (default) or the rule-based placement it corrects", default="learned",
+    choices=(("learned", "learned from ANSUR II"), ("rules", "rule-based placement")))
+
+
 class SkelPredictor:
     """BSM skeleton inside a fitted body (see the module docstring)."""
 
     name = "skel"
     title = "Biomechanical skeleton (SKEL-style BSM in the body)"
-    inputs = ("fitted_body",)
+    inputs = ("fitted_body",)  # kind body_fit (its old name: also the key callers pass)
     outputs = ("bone_meshes", "joint_centres", "pose")
+    settings = (MODEL_FILE, SKELETON)
 
     def __init__(self, options: Any = None, published_model: str | Path | None = None) -> None:
         self.options = options
@@ -144,23 +183,43 @@ class SkelPredictor:
         """Write a prediction to ``folder`` (see :func:`export_result`)."""
         return export_result(result, folder)
 
-    def rig_for(self, model: Any, shape: Mapping[str, float]) -> Any:
-        """The rig of a shape (cached per predictor instance)."""
+    def rig_for(self, model: Any, shape: Mapping[str, float], skeleton: str = "learned") -> Any:
+        """The rig of a shape (cached per predictor instance); ``skeleton``: the placement
+        (``"learned"`` or ``"rules"``)."""
         from intus.engine.skeleton.rig import build_rig
 
-        key = (model.name, tuple(sorted((k, round(float(v), 6)) for k, v in shape.items())))
+        key = (model.name, tuple(sorted((k, round(float(v), 6)) for k, v in shape.items())), skeleton)
         if key not in self._rigs:
             self._rigs.clear()  # one subject at a time
-            self._rigs[key] = build_rig(model, dict(shape))
+            self._rigs[key] = build_rig(model, dict(shape), skeleton=skeleton)
         return self._rigs[key]
 
-    def predict(self, inputs: Mapping[str, Any], progress: Progress, cancel: CancelToken) -> dict[str, Any]:
-        model_file = inputs.get("skel_model", self.published_model)
+    def check_settings(self, settings: Mapping[str, Any]) -> None:
+        """A published SKEL file runs only with the body-models package (``ModelError``
+        saying how to install it, or to go back to the Intus skeleton)."""
+        p = settings.get(MODEL_FILE.key)
+        if p is not None and not body_models_available():
+            from .published import INSTALL_HINT
+
+            raise ModelError(f"running the published SKEL ({Path(p).name}) needs the body-models package: "
+                             f"{INSTALL_HINT}; or clear the {MODEL_FILE.label} to use the Intus skeleton")
+
+    def predict(self, inputs: Mapping[str, Any], settings: Mapping[str, Any] | None = None,
+                progress: Progress | None = None, cancel: CancelToken | None = None) -> dict[str, Any]:
+        """Settings: ``model_file`` (a published SKEL pickle or ``None``), ``skeleton``
+        (``"learned"``, the default, or ``"rules"``: the Intus skeleton's placement). The older call
+        ``predict(inputs, progress, cancel)`` still works (``inputs["skel_model"]``)."""
+        if isinstance(settings, Progress):  # the older predict(inputs, progress, cancel)
+            settings, progress, cancel = None, settings, progress
+        progress = progress or Progress()
+        cancel = cancel or CancelToken()
+        model_file = (settings or {}).get(MODEL_FILE.key) or inputs.get("skel_model", self.published_model)
         if model_file is not None:  # the user's published SKEL pickle (plugins/skel/published.py)
             return self._predict_published(Path(model_file), inputs, progress, cancel)
         if "fitted_body" not in inputs:
             raise ModelError("the skel predictor needs a fitted body")
-        return self._predict_intus(as_fitted_body(inputs["fitted_body"]), progress, cancel)
+        placement = SKELETON.check((settings or {}).get(SKELETON.key) or SKELETON.default)
+        return self._predict_intus(as_fitted_body(inputs["fitted_body"]), progress, cancel, placement)
 
     def _predict_published(self, model_file: Path, inputs: Mapping[str, Any], progress: Progress,
                            cancel: CancelToken) -> dict[str, Any]:
@@ -176,7 +235,9 @@ class SkelPredictor:
             targets = inputs.get("skel_joint_targets")
             if targets is None and body.model == "anny":
                 progress(0.02, "placing the Intus skeleton for SKEL's joint targets")
-                intus = self._predict_intus(body, progress.sub(0.02, 0.4), cancel)
+                # the rule placement: its joints follow the surface SKEL is fitted to (the learned
+                # skeleton's follow ANSUR's bones, e.g. wrists ~60 mm beyond Anny's short forearms)
+                intus = self._predict_intus(body, progress.sub(0.02, 0.4), cancel, "rules")
                 targets, start = bone_joint_targets(intus), 0.4
             run["skel_joint_targets"] = targets or None
         progress(start, f"published SKEL of {model_file.name}")
@@ -184,7 +245,8 @@ class SkelPredictor:
         progress(1.0, "published SKEL fitted" if res["metrics"] else "published SKEL posed")
         return res
 
-    def _predict_intus(self, body: FittedBody, progress: Progress, cancel: CancelToken) -> dict[str, Any]:
+    def _predict_intus(self, body: FittedBody, progress: Progress, cancel: CancelToken,
+                       skeleton: str = "learned") -> dict[str, Any]:
         from intus.engine.body.model import cpu_fit_mode
         from intus.engine.skeleton.fit import fit_to_mesh
 
@@ -192,7 +254,7 @@ class SkelPredictor:
         progress(0.02, "placing the skeleton in the body")
         cancel.raise_if_cancelled()
         with cpu_fit_mode(1):
-            rig = self.rig_for(model, body.shape)
+            rig = self.rig_for(model, body.shape, skeleton)
             cancel.raise_if_cancelled()
             verts, _ = body_surface(body, model)
             # the rig lives in the model's native placement: bring the surface there (rotation
@@ -272,7 +334,13 @@ def export_result(result: Mapping[str, Any], folder: str | Path, formats: Any = 
         write_text_atomic(out / "skel_params.json", json.dumps(params, indent=1))
         paths["params"] = out / "skel_params.json"
     joints = {k: np.asarray(v, float).round(3).tolist() for k, v in result["joint_centres"].items()}
-    write_text_atomic(out / "joints.json", json.dumps({"frame": "LPS mm", "joints": joints}, indent=1))
+    meta = {"frame": "LPS mm"}
+    if "skeleton" in result:  # which point each joint is (engine/skeleton/export.py)
+        meta["point"] = ("origin of each joint's child-side frame, as in the .osim; except "
+                         "scapulothoracic_r/l: here the scapula's contact point on the thorax "
+                         "ellipsoid, in the .osim the centre of the sphere the scapula turns about, "
+                         "the contact distance further in along that joint frame's z axis")
+    write_text_atomic(out / "joints.json", json.dumps({**meta, "joints": joints}, indent=1))
     write_text_atomic(out / "metrics.json", json.dumps(result.get("metrics", {}), indent=1, default=float))
     paths["joints"] = out / "joints.json"
     paths["metrics"] = out / "metrics.json"

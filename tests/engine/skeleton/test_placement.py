@@ -113,7 +113,7 @@ def test_placed_joints_coincide_with_the_regressed_centres_and_bones_grow_with_s
     statures = []
     for h in (0.1, 0.5, 0.9):
         v = _rest(anny, {"gender": 0.3, "height": h, "age": 0.8})
-        sk = place_skeleton(v, lms)
+        sk = place_skeleton(v, lms, skeleton="rules")  # the learned correction moves them on purpose
         target = sk.centres.world_mm()
         placed = sk.joint_centres_mm()
         err = max(float(np.linalg.norm(placed[k] - target[k])) for k in target if k in placed)

@@ -5,8 +5,8 @@ import numpy as np
 import torch
 
 from intus.engine.skeleton.bsm import POSE_DOF
-from intus.engine.skeleton.kinematics import fk
-from intus.engine.skeleton.rig import N_Q, CompiledTree, rig_vertex_subset
+from intus.engine.skeleton.kinematics import CompiledTree, fk
+from intus.engine.skeleton.rig import N_Q, rig_vertex_subset
 
 
 def _posed(rig, values):
@@ -28,8 +28,9 @@ def test_rest_pose_reproduces_the_body_and_weights_are_a_partition(rig):
               "ulna_r", "radius_r", "hand_l", "lumbar_body"):
         assert b in owned, b
     assert rig.weights[:, names.index("talus_r")].max() == 0  # Anny's foot goes to the calcaneus
-    # the rest joints are the regressed joint centres
-    target = rig.skeleton.centres.world_mm()
+    # the rest joints are the skeleton's (the rule skeleton's: the regressed joint centres; the
+    # learned correction moves them on purpose, test_placement checks the rules')
+    target = rig.skeleton.joint_centres_mm()
     for k, p in target.items():
         if k in rig.joint_names:
             np.testing.assert_allclose(j[rig.joint_names.index(k)], p, atol=1e-6)

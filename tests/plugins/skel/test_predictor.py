@@ -57,19 +57,37 @@ def test_skel_predicts_bones_joints_and_pose_inside_the_body(anny, posed, regist
     assert (tmp_path / "out" / "skel.mot").is_file()
 
 
-def test_a_fit_object_with_pose_and_transform_is_accepted(anny, posed, registry):
+def test_a_body_given_by_pose_and_transform_is_accepted(anny, posed, registry):
     pose, verts = posed
-
-    class Fit:  # what engine.fitting.dxa.DxaFit offers
-        model_name = "anny"
-        shape = SHAPE
-        transform = WorldTransform(np.eye(3), np.zeros(3), 1000.0)
-        translation_mm = np.array([15.0, -30.0, 920.0])
-        vertices = None
-
-    Fit.pose = pose
-    res = registry.job("skel", {"fitted_body": Fit()}).run()
+    body = {"model": "anny", "shape": SHAPE, "pose": pose, "transform": WorldTransform(np.eye(3), np.zeros(3), 1000.0),
+            "translation_mm": np.array([15.0, -30.0, 920.0])}
+    res = registry.job("skel", {"fitted_body": body}).run()
     assert res["metrics"]["mean_vertex_mm"] < 10.0 and res["pose"]["knee_angle_r"] > 0.6
+
+
+def test_a_body_fit_is_read_by_its_type_not_guessed(tmp_path):
+    """The engine's BodyFit (any kind), a BodyFitResult around it, or its saved folder give
+    the predictor the fit's own fields; other objects are refused."""
+    from intus.engine.fitting.mesh import MeshFit
+    from intus.engine.fitting.store import BodyFitResult
+    from intus.plugins.skel.predictor import as_fitted_body
+
+    v = np.random.default_rng(0).normal(size=(12, 3)) * 100
+    f = np.array([[0, 1, 2], [2, 3, 4]])
+    fit = MeshFit("anny", dict(SHAPE), np.full((3, 3), 0.1), np.array([1.0, 2.0, 3.0]), WorldTransform(), v,
+                  np.zeros((3, 3)), f, registered_vertices=v + 1.0)
+    BodyFitResult.of(fit).save(tmp_path / "fit")
+    for given in (fit, BodyFitResult.of(fit), tmp_path / "fit"):
+        body = as_fitted_body(given)
+        assert body.model == "anny" and body.shape == pytest.approx(SHAPE)
+        assert np.array_equal(body.vertices, v) and np.array_equal(body.faces, f)
+        assert np.array_equal(body.pose, fit.pose) and np.array_equal(body.translation_mm, [1.0, 2.0, 3.0])
+
+    class LooksLikeAFit:  # duck-typed objects are no longer guessed at
+        model_name, shape, vertices = "anny", dict(SHAPE), v
+
+    with pytest.raises(InputError, match="LooksLikeAFit"):
+        as_fitted_body(LooksLikeAFit())
 
 
 def test_bad_inputs_and_cancel(registry):

@@ -1,0 +1,174 @@
+"""ANSUR II subjects for the skeleton: their bony truth, their outside measurements, and the
+Anny body fitted to those measurements.
+
+ANSUR II (6,068 US Army adults, 17-58 years; shipped with nimblephysics, see
+:mod:`engine.skeleton.data`) records palpated bony measurements beside the outside ones.
+The learned skeleton (:mod:`engine.skeleton.learned`) and ``benchmarks/ansur_bones.py`` split
+it by subject id parity: even ids train, odd ids are held out.
+
+**Body fit to outside measurements only** (:data:`INPUTS`: stature, weight, chest, waist and
+buttock circumferences): the Anny phenotype (muscle, weight, height, proportions; gender from
+the recorded sex, age fixed at an adult 30 years) is found by bounded least squares on a
+polynomial surrogate of :func:`engine.body.measure.measure_model` (:func:`surrogate`, fitted
+once per sex on Sobol samples of the phenotype and cached), then the real Anny body of that
+phenotype is evaluated (:func:`body_measurements`). All lengths in mm, weight in kg.
+"""
+from __future__ import annotations
+
+import csv
+import time
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+from numpy.typing import NDArray
+
+#: the outside measurements the body fit (and the linear-regression baseline) use; ANSUR's
+#: thigh circumference (at the gluteal furrow) and hip breadth (standing, legs together) are
+#: left out: Anny's A-pose and its thigh level do not measure the same thing
+INPUTS = ("stature", "weightkg", "chestcircumference", "waistcircumference", "buttockcircumference")
+#: the bony quantities (names of :meth:`SubjectSkeleton.measurements_mm`)
+QUANTITIES = ("femur", "tibia", "humerus", "forearm", "biacromial", "bicristal")
+#: residual scales of the body fit (mm; kg for weight)
+SIGMA = {"stature": 5.0, "weightkg": 1.5, "chestcircumference": 15.0, "waistcircumference": 15.0,
+         "buttockcircumference": 15.0}
+#: the phenotype parameters the body fit frees (each in [0, 1])
+FREE = ("muscle", "weight", "height", "proportions")
+#: the adult age (years) of every fitted body
+AGE_YEARS = 30.0
+
+
+def ansur_truth(row: dict) -> dict[str, float]:
+    """ANSUR's bony quantities of one subject (mm): femur = trochanterion height - lateral
+    femoral epicondyle height, tibia = tibiale height - lateral malleolus height, humerus =
+    acromion-radiale length, forearm = radiale-stylion length, bi-acromial and bicristal
+    breadth."""
+    f = lambda k: float(row[k])  # noqa: E731
+    return {"femur": f("trochanterionheight") - f("lateralfemoralepicondyleheight"),
+            "tibia": f("tibialheight") - f("lateralmalleolusheight"),
+            "humerus": f("acromionradialelength"), "forearm": f("radialestylionlength"),
+            "biacromial": f("biacromialbreadth"), "bicristal": f("bicristalbreadth")}
+
+
+def ansur_inputs(row: dict) -> dict[str, float]:
+    """The outside measurements of :data:`INPUTS` (mm; weight in kg)."""
+    out = {k: float(row[k]) for k in INPUTS}
+    out["weightkg"] /= 10.0  # ANSUR records weight in 0.1 kg
+    return out
+
+
+def load_ansur(data: str | Path | None = None) -> list[dict]:
+    """Every ANSUR II subject as its CSV row (strings) plus ``sex`` ('M' / 'F') and ``id``;
+    ``data``: a folder with ``ANSUR_II_MALE_Public.csv`` and ``ANSUR_II_FEMALE_Public.csv``
+    (default: the tables nimblephysics ships)."""
+    from ..errors import InputError
+    from .data import ansur_csv_path
+
+    rows = []
+    for sex in ("M", "F"):
+        path = ansur_csv_path(sex) if data is None else Path(data) / f"ANSUR_II_{'MALE' if sex == 'M' else 'FEMALE'}_Public.csv"
+        if not path.is_file():
+            raise InputError(f"the ANSUR II table {path.name} is not in {path.parent}")
+        with open(path, newline="", encoding="latin-1") as fh:
+            for r in csv.DictReader(fh):
+                r["sex"] = sex
+                r["id"] = int(r.get("subjectid") or r.get("SubjectId"))
+                rows.append(r)
+    return rows
+
+
+def split(rows: list[dict]) -> tuple[list[dict], list[dict]]:
+    """(training half: even subject ids, held-out half: odd ids)."""
+    return [r for r in rows if r["id"] % 2 == 0], [r for r in rows if r["id"] % 2 == 1]
+
+
+def phenotype(sex: str, x: Any) -> dict[str, float]:
+    """The Anny phenotype of a sex and the free parameters ``x`` (:data:`FREE` order)."""
+    from ..body.anny_model import anny_age_from_years
+
+    return {"gender": 0.0 if sex == "M" else 1.0, "age": float(anny_age_from_years(AGE_YEARS)),
+            **dict(zip(FREE, np.asarray(x, float).tolist()))}
+
+
+def body_measurements(model: Any, phen: dict[str, float]) -> tuple[dict[str, float], NDArray, NDArray]:
+    """ANSUR-named measurements of an Anny body (:data:`INPUTS`; rest pose), its zero-pose
+    vertices (world LPS mm) and joints (mm)."""
+    import torch
+
+    from ..body.measure import measure_model
+
+    shape = model.shape_from_dict(phen)
+    m = measure_model(model, shape)
+    with torch.no_grad():
+        out = model(shape, model.zero_pose())
+    meas = {"stature": m.stature_mm, "weightkg": m.mass_kg, "chestcircumference": m.chest_mm or np.nan,
+            "waistcircumference": m.waist_mm or np.nan, "buttockcircumference": m.hip_mm or np.nan}
+    return meas, out.vertices[0].double().numpy(), out.joints[0].double().numpy()
+
+
+def poly_features(x: NDArray, degree: int = 3) -> NDArray[np.float64]:
+    """Polynomial features of phenotype rows (N, 4) up to ``degree`` (2: 15, 3: 35 columns)."""
+    x = np.atleast_2d(x)
+    n = x.shape[1]
+    cols = [np.ones(len(x))] + [x[:, i] for i in range(n)]
+    if degree >= 2:
+        cols += [x[:, i] * x[:, j] for i in range(n) for j in range(i, n)]
+    if degree >= 3:
+        cols += [x[:, i] * x[:, j] * x[:, k] for i in range(n) for j in range(i, n) for k in range(j, n)]
+    return np.stack(cols, 1)
+
+
+def surrogate(model: Any, sex: str, samples: int, seed: int, cache: Path | None, degree: int = 3,
+              log: Callable[[str], None] | None = None) -> dict[str, NDArray]:
+    """Polynomial surrogate phenotype (:data:`FREE`) -> :data:`INPUTS` for one sex, fitted by
+    least squares on ``samples`` Sobol samples (cached as NPZ in ``cache`` when given):
+    ``coef``, the samples ``x`` and their measurements ``y``, ``degree``."""
+    from scipy.stats import qmc
+
+    gender = 0.0 if sex == "M" else 1.0
+    f = None if cache is None else cache / f"ansur_surrogate_g{gender:.1f}_a{AGE_YEARS:.0f}_n{samples}_s{seed}.npz"
+    if f is not None and f.is_file():
+        z = np.load(f)
+        x, y = z["x"], z["y"]
+    else:
+        x = qmc.Sobol(len(FREE), seed=seed).random(1 << int(np.ceil(np.log2(samples))))[:samples]
+        ys = []
+        t0 = time.perf_counter()
+        for i, row in enumerate(x):
+            meas, _, _ = body_measurements(model, phenotype(sex, row))
+            ys.append([meas[k] for k in INPUTS])
+            if log is not None and (i + 1) % 32 == 0:
+                log(f"surrogate {sex}: {i + 1}/{samples} ({time.perf_counter() - t0:.0f} s)")
+        y = np.array(ys)
+        if f is not None:
+            import io
+
+            from ..atomic import write_bytes_atomic
+
+            buf = io.BytesIO()
+            np.savez(buf, x=x, y=y)
+            f.parent.mkdir(parents=True, exist_ok=True)
+            write_bytes_atomic(f, buf.getvalue())
+    ok = np.isfinite(y).all(1)
+    coef = np.linalg.lstsq(poly_features(x[ok], degree), y[ok], rcond=None)[0]
+    return {"coef": coef, "x": x, "y": y, "degree": np.array(degree)}
+
+
+def fit_phenotype(sur: dict, target: dict[str, float]) -> NDArray[np.float64]:
+    """The free phenotype (:data:`FREE`, in [0, 1]) whose surrogate measurements best match
+    ``target`` (:data:`INPUTS`; residuals scaled by :data:`SIGMA`), best of three starts."""
+    from scipy.optimize import least_squares
+
+    t = np.array([target[k] for k in INPUTS])
+    s = np.array([SIGMA[k] for k in INPUTS])
+    deg = int(sur["degree"])
+
+    def res(x: NDArray) -> NDArray:
+        return (poly_features(x, deg)[0] @ sur["coef"] - t) / s
+
+    best = None
+    for x0 in (np.full(4, 0.5), np.array([0.5, 0.8, 0.5, 0.5]), np.array([0.5, 0.2, 0.5, 0.5])):
+        r = least_squares(res, x0, bounds=(0.0, 1.0))
+        if best is None or r.cost < best.cost:
+            best = r
+    return best.x

@@ -1,0 +1,301 @@
+"""The skeleton learned from ANSUR II: a skeleton shape vector, its per-subject fit, and a
+regressor from the body's outside to it (after OSSO, thesis chapter 3).
+
+**Skeleton shape vector** (:data:`VECTOR`, dimensionless): per ANSUR bony quantity the log of
+the factor by which the rule-based skeleton (:func:`engine.skeleton.placement.place_skeleton`
+with ``skeleton="rules"``, the prior) is changed -- femur, tibia (with the fibula), humerus
+and forearm (ulna and radius) scaled along their joint axes about the proximal joint (the
+joints below follow), the shoulder blades (with the arms) moved sideways for the bi-acromial
+breadth, the pelvis widened for the bicristal breadth (:func:`apply_vector`, through
+:func:`engine.skeleton.shape.stretch_skeleton`; ``v = 0`` is the rule skeleton). The learned
+model stores a PCA basis of the training subjects' vectors (OSSO's skeleton PCA).
+
+**Per-subject fit** (:func:`fit_vector`): the vector whose skeleton's bony measurements
+(:meth:`SubjectSkeleton.measurements_mm`) match given ones, by Gauss-Newton on
+``[(m(v) - m*) / sigma; v / prior_sd]`` with a finite-difference Jacobian, to convergence.
+
+**Regressor** (:class:`LearnedSkeleton`): ridge regression, its strength chosen per vector
+component by K-fold cross-validation, from body features (:func:`body_features`: stature,
+skin-landmark heights, lengths and skeletal breadths, trunk depths and the rule skeleton's own
+measurements, all measured on the rest surface, mm) to the vector, the prediction clipped in
+the PCA basis (3 training s.d. per component). Trained by
+:func:`engine.skeleton.learned_training.train_skeleton` (``intus train skeleton``) on the even-id half of ANSUR II, each
+subject's body fitted to the outside measurements only (:mod:`engine.skeleton.ansur`). Weights:
+``resources/skeleton/learned_skeleton.npz`` (+ ``MODEL_CARD.md``, ``learned_skeleton.json``).
+"""
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from functools import lru_cache
+from pathlib import Path
+from typing import Any, Mapping, Sequence
+
+import numpy as np
+from numpy.typing import NDArray
+
+from ..errors import InputError, ModelError
+from ..paths import resources_dir
+from .shape import QUANTITIES, stretch_skeleton
+
+#: components of the skeleton shape vector (log factors of :data:`QUANTITIES`)
+VECTOR = tuple(f"log_{q}" for q in QUANTITIES)
+#: the shipped model
+MODEL_PATH = resources_dir() / "skeleton" / "learned_skeleton.npz"
+#: prior s.d. of each vector component in the per-subject fit (log units: +-25 %)
+PRIOR_SD = 0.25
+#: measurement s.d. (mm) of the per-subject fit
+SIGMA_MM = 1.0
+#: predicted PCA coefficients are clipped to this many training s.d.s
+CLIP_SD = 3.0
+#: skin landmarks whose height above the sole is a feature
+_HEIGHTS = ("acromion.R", "iliocristale.R", "trochanter.R", "femoral_epicondyle_lat.R", "malleolus_lat.R",
+            "radial_styloid.R", "humeral_epicondyle_lat.R", "C7", "suprasternale", "ASIS.R")
+_BREADTHS = ("pelvis_width", "pelvis_depth", "biacromial", "bicristal", "bitrochanteric", "knee_r",
+             "elbow_r", "wrist_r", "ankle_r", "foot_r")
+#: stature fractions of the trunk-depth sections
+_DEPTH_LEVELS = (0.72, 0.62, 0.52)
+FEATURES = (("stature",) + tuple(f"height_{n}" for n in _HEIGHTS) + tuple(f"breadth_{n}" for n in _BREADTHS)
+            + ("upperarm_skin", "forearm_skin") + tuple(f"depth_{f:.2f}" for f in _DEPTH_LEVELS)
+            + tuple(f"rules_{q}" for q in QUANTITIES))
+
+
+def measurements(skeleton: Any) -> NDArray[np.float64]:
+    """The skeleton's bony measurements (mm) in :data:`QUANTITIES` order."""
+    m = skeleton.measurements_mm()
+    return np.array([m[q] for q in QUANTITIES])
+
+
+def apply_vector(skeleton: Any, v: Any, meshes: bool = True) -> Any:
+    """The rule skeleton ``skeleton`` changed by the shape vector ``v`` (:data:`VECTOR`):
+    each measurement ``m_i`` is asked to become ``m_i exp(v_i)`` (``meshes=False``: bone
+    meshes left unchanged, for measuring)."""
+    v = np.asarray(v, float).reshape(-1)
+    if v.shape != (len(VECTOR),):
+        raise InputError(f"a skeleton shape vector has {len(VECTOR)} components, not {v.size}")
+    m0 = measurements(skeleton)
+    return stretch_skeleton(skeleton, {q: float(m * np.expm1(x)) for q, m, x in zip(QUANTITIES, m0, v)}, meshes)
+
+
+@dataclass
+class VectorFit:
+    """A per-subject fit: ``v`` (:data:`VECTOR`), the fitted measurements and residuals (mm),
+    iterations and whether it converged."""
+
+    v: NDArray[np.float64]
+    measurements_mm: NDArray[np.float64]
+    residual_mm: NDArray[np.float64]
+    iterations: int
+    converged: bool
+
+
+def fit_vector(skeleton: Any, target_mm: Any, prior_sd: float = PRIOR_SD, sigma_mm: float = SIGMA_MM,
+               tol: float = 1e-5, max_iterations: int = 30, step: float = 1e-4) -> VectorFit:
+    """The shape vector whose skeleton (:func:`apply_vector` of the rule skeleton) has the
+    bony measurements ``target_mm`` (:data:`QUANTITIES` order, mm): Gauss-Newton on
+    ``[(m(v) - target) / sigma_mm; v / prior_sd]``, the Jacobian started at ``diag(m(0))`` (each
+    measurement scaled by its own factor) and updated by Broyden's rank-one formula while the
+    energy falls (one evaluation per iteration), retaken by forward differences (step ``step``)
+    when it does not; stops when the step's largest
+    component is below ``tol`` (log units; 1e-5 is 0.004 mm on a 400 mm bone)."""
+    t = np.asarray(target_mm, float)
+    n = len(VECTOR)
+    v = np.zeros(n)
+    m = measurements(skeleton)
+
+    def energy(vv: NDArray, mm: NDArray) -> float:
+        return float(((mm - t) ** 2).sum() / sigma_mm ** 2 + (vv ** 2).sum() / prior_sd ** 2)
+
+    def jacobian(vv: NDArray, mm: NDArray) -> NDArray:
+        jac = np.empty((n, n))
+        for j in range(n):
+            e = vv.copy()
+            e[j] += step
+            jac[:, j] = (measurements(apply_vector(skeleton, e, False)) - mm) / step
+        return jac
+
+    jac = np.diag(m)  # each measurement scales with its own factor: m_i exp(v_i)
+    e0 = energy(v, m)
+    converged = False
+    it = 0
+    for it in range(1, max_iterations + 1):
+        a = jac.T @ jac / sigma_mm ** 2 + np.eye(n) / prior_sd ** 2
+        g = jac.T @ (m - t) / sigma_mm ** 2 + v / prior_sd ** 2
+        dv = -np.linalg.solve(a, g)
+        v1 = v + dv
+        m1 = measurements(apply_vector(skeleton, v1, False))
+        e1 = energy(v1, m1)
+        if e1 > e0 + 1e-12 * max(e0, 1.0):  # the Jacobian misleads: retake it here
+            jac = jacobian(v, m)
+            continue
+        jac = jac + np.outer(m1 - m - jac @ dv, dv) / float(dv @ dv)  # Broyden's update
+        v, m, e0 = v1, m1, e1
+        if np.abs(dv).max() < tol:
+            converged = True
+            break
+    return VectorFit(v, m, m - t, it, converged)
+
+
+def body_features(vertices_mm: Any, landmarks_mm: Mapping[str, Any], rules: Any) -> NDArray[np.float64]:
+    """Body features (:data:`FEATURES`, mm) of a rest surface (world LPS mm, +z up), its
+    skin landmarks ``{name: (3,) mm}`` and the rule skeleton placed in it."""
+    v = np.asarray(vertices_mm, float)
+    floor = float(v[:, 2].min())
+    stature = float(v[:, 2].max() - floor)
+    lm = {k: np.asarray(p, float) for k, p in landmarks_mm.items()}
+    out = [stature] + [float(lm[n][2] - floor) for n in _HEIGHTS]
+    out += [1000.0 * float(rules.centres.breadths[b]) for b in _BREADTHS]
+    out += [float(np.linalg.norm(lm["acromion.R"] - lm["humeral_epicondyle_lat.R"])),
+            float(np.linalg.norm(lm["humeral_epicondyle_lat.R"] - lm["radial_styloid.R"]))]
+    for f in _DEPTH_LEVELS:
+        z = floor + f * stature
+        band = v[np.abs(v[:, 2] - z) < 10.0]
+        out.append(float(np.ptp(band[:, 1])) if len(band) else 0.0)
+    out += measurements(rules).tolist()
+    return np.array(out)
+
+
+@dataclass(frozen=True, eq=False)
+class LearnedSkeleton:
+    """The regressor body features -> skeleton shape vector (see the module docstring).
+
+    ``x_mean``, ``x_sd`` standardise :data:`FEATURES`; ``coef`` (F, 6), ``intercept`` (6,)
+    predict the vector (one ridge per component, strength ``alpha[j]``); the prediction's
+    coordinates ``z = (v - v_mean) @ basis.T`` in the training vectors' PCA basis (``basis``
+    (K, 6), rows orthonormal) are clipped to :data:`CLIP_SD` times their training s.d.
+    ``z_sd``, so that a body far from the training range gets a plausible skeleton."""
+
+    x_mean: NDArray[np.float64]
+    x_sd: NDArray[np.float64]
+    coef: NDArray[np.float64]
+    intercept: NDArray[np.float64]
+    v_mean: NDArray[np.float64]
+    basis: NDArray[np.float64]
+    z_sd: NDArray[np.float64]
+    alpha: NDArray[np.float64]
+    features: tuple[str, ...] = FEATURES
+
+    def predict(self, x: Any) -> NDArray[np.float64]:
+        """Shape vectors ``(N, 6)`` (or ``(6,)``) of feature rows ``(N, F)`` (or ``(F,)``)."""
+        xa = np.asarray(x, float)
+        one = xa.ndim == 1
+        xa = np.atleast_2d(xa)
+        v = ((xa - self.x_mean) / self.x_sd) @ self.coef + self.intercept
+        z = (v - self.v_mean) @ self.basis.T
+        v = v + (np.clip(z, -CLIP_SD * self.z_sd, CLIP_SD * self.z_sd) - z) @ self.basis
+        return v[0] if one else v
+
+    def save(self, path: str | Path, meta: Mapping[str, Any] | None = None) -> None:
+        """Write the weights (NPZ, no pickled objects) atomically."""
+        import io
+
+        from ..atomic import write_bytes_atomic
+
+        buf = io.BytesIO()
+        np.savez(buf, x_mean=self.x_mean, x_sd=self.x_sd, coef=self.coef, intercept=self.intercept,
+                 v_mean=self.v_mean, basis=self.basis, z_sd=self.z_sd, alpha=np.asarray(self.alpha, float),
+                 features=np.array(self.features), vector=np.array(VECTOR),
+                 meta=np.array(json.dumps(dict(meta or {}), sort_keys=True)))
+        Path(path).parent.mkdir(parents=True, exist_ok=True)
+        write_bytes_atomic(path, buf.getvalue())
+
+    @classmethod
+    def load(cls, path: str | Path) -> "LearnedSkeleton":
+        p = Path(path)
+        if not p.is_file():
+            raise ModelError(f"the learned skeleton model {p} is missing: regenerate it with "
+                             "'intus train skeleton', or place the skeleton with skeleton='rules'")
+        with np.load(p, allow_pickle=False) as z:
+            feats = tuple(str(f) for f in z["features"])
+            if feats != FEATURES or tuple(str(f) for f in z["vector"]) != VECTOR:
+                raise ModelError(f"{p} was trained for other features or another skeleton vector: "
+                                 "regenerate it with 'intus train skeleton'")
+            return cls(z["x_mean"], z["x_sd"], z["coef"], z["intercept"], z["v_mean"], z["basis"], z["z_sd"],
+                       np.asarray(z["alpha"], float), feats)
+
+
+@lru_cache(maxsize=4)
+def learned_model(path: str | None = None) -> LearnedSkeleton:
+    """The shipped learned skeleton (or the one at ``path``), cached."""
+    return LearnedSkeleton.load(path or MODEL_PATH)
+
+
+def learned_skeleton(rules: Any, vertices_mm: Any, landmarks_mm: Mapping[str, Any],
+                     model: LearnedSkeleton | None = None) -> Any:
+    """The learned skeleton of a body: the rule skeleton ``rules`` changed by the predicted
+    shape vector (``skeleton.placement = "learned"``, ``skeleton.shape_vector`` set)."""
+    mdl = model or learned_model()
+    v = mdl.predict(body_features(vertices_mm, landmarks_mm, rules))
+    sk = apply_vector(rules, v)
+    sk.placement = "learned"
+    sk.shape_vector = v
+    return sk
+
+
+# -- training --------------------------------------------------------------------------------
+def pca(v: NDArray, keep: float = 0.9999) -> tuple[NDArray, NDArray, NDArray]:
+    """(mean, basis (K, D) orthonormal rows, explained variance ratios of all D) of rows
+    ``v``; K components explain at least ``keep`` of the variance."""
+    mean = v.mean(0)
+    _, s, vt = np.linalg.svd(v - mean, full_matrices=False)
+    ratio = s ** 2 / max(float((s ** 2).sum()), 1e-300)
+    k = int(np.searchsorted(np.cumsum(ratio), keep) + 1)
+    return mean, vt[: min(k, len(s))], ratio
+
+
+def ridge(x: NDArray, y: NDArray, alpha: Any) -> tuple[NDArray, NDArray]:
+    """Ridge on standardised ``x``, one strength per output column (``alpha`` scalar or
+    (K,)): (coef (F, K), intercept (K,))."""
+    ym = y.mean(0)
+    f = x.shape[1]
+    alphas = np.broadcast_to(np.asarray(alpha, float), (y.shape[1],))
+    xc = x - x.mean(0)
+    coef = np.empty((f, y.shape[1]))
+    for a in np.unique(alphas):
+        cols = np.flatnonzero(alphas == a)
+        coef[:, cols] = np.linalg.solve(xc.T @ xc + a * len(x) * np.eye(f), xc.T @ (y[:, cols] - ym[cols]))
+    return coef, ym - x.mean(0) @ coef
+
+
+def _folds(n: int, k: int, seed: int) -> NDArray[np.int64]:
+    return np.random.default_rng(seed).permutation(np.arange(n) % k)
+
+
+def cross_validate(x: NDArray, v: NDArray, rules: Sequence[Any], truth: NDArray, alphas: Sequence[float],
+                   folds: int, seed: int) -> dict[str, Any]:
+    """K-fold cross-validation of the whole learner (standardisation, PCA, ridge) for each
+    ridge strength; each vector component takes the strength with the least error of its
+    quantity, measured on the linearised skeleton (``m_rules exp(v)``); the chosen learner's
+    error is then that of the real skeletons (:func:`apply_vector` of each held-out subject's
+    rule skeleton) against ``truth`` (mm). Returns ``alpha`` (6,), the per-quantity ``mae``
+    and ``bias`` (mm), ``mae_by_alpha`` and the cross-validated ``predicted_mm``."""
+    fold = _folds(len(x), folds, seed)
+    m_rules = np.array([measurements(r) for r in rules])
+    preds, errs = [], []
+    for a in alphas:
+        vp = np.empty_like(v)
+        for f in range(folds):
+            tr, te = fold != f, fold == f
+            vp[te] = _fit(x[tr], v[tr], a).predict(x[te])
+        preds.append(vp)
+        errs.append(np.abs(m_rules * np.exp(vp) - truth).mean(0))
+    errs_a = np.array(errs)
+    best = errs_a.argmin(0)  # per quantity
+    alpha = np.array([alphas[i] for i in best], float)
+    vp = np.empty_like(v)
+    for f in range(folds):
+        tr, te = fold != f, fold == f
+        vp[te] = _fit(x[tr], v[tr], alpha).predict(x[te])
+    m_cv = np.array([measurements(apply_vector(r, p, False)) for r, p in zip(rules, vp)])
+    return {"alpha": alpha, "mae": np.abs(m_cv - truth).mean(0), "bias": (m_cv - truth).mean(0),
+            "mae_by_alpha": {float(a): e.tolist() for a, e in zip(alphas, errs)}, "predicted_mm": m_cv}
+
+
+def _fit(x: NDArray, v: NDArray, alpha: Any, keep: float = 0.9999) -> LearnedSkeleton:
+    x_mean, x_sd = x.mean(0), x.std(0)
+    x_sd = np.where(x_sd > 1e-9, x_sd, 1.0)
+    coef, icpt = ridge((x - x_mean) / x_sd, v, alpha)
+    v_mean, basis, _ = pca(v, keep)
+    z = (v - v_mean) @ basis.T
+    return LearnedSkeleton(x_mean, x_sd, coef, icpt, v_mean, basis, z.std(0) + 1e-12,
+                           np.broadcast_to(np.asarray(alpha, float), (v.shape[1],)).copy())
