@@ -127,7 +127,9 @@ def build_standin(model: Any, path: Path, *, samples: int = 48, reduction: float
     from intus.engine.surface import _decimate
 
     rng = np.random.default_rng(seed)
-    rigs = [build_rig(model, TEMPLATE_SHAPE)] + [build_rig(model, s) for s in REGRESSOR_SHAPES]
+    # the stand-in's own bones sit inside its own skin, as the published SKEL's do: the rule
+    # skeleton (the learned one follows real ANSUR forearms, longer than Anny's)
+    rigs = [build_rig(model, s, skeleton="rules") for s in (TEMPLATE_SHAPE, *REGRESSOR_SHAPES)]
     rig = rigs[0]
     world = rig.skeleton.world
     anny_v = world.inverse_np(rig.rest_vertices_mm)
