@@ -152,8 +152,10 @@ class StatsPanel(QDockWidget):
         if layer is None:
             self.caption.setText("No label map: choose one in the layer list or the Segment Editor")
         else:
+            covers = (getattr(layer.labelmap, "provenance", None) or {}).get("bt_covers")
             self.caption.setText(f"{layer.name}" + (f" — intensities of {img.name}" if img is not None else
-                                                    " — no image on this grid (no mean / SD)"))
+                                                    " — no image on this grid (no mean / SD)")
+                                 + (f"\nBT covers: {covers}" if covers else ""))
         self.table.setRowCount(len(self.rows))
         for r, st in enumerate(self.rows):
             size = st.area_cm2 if two_d else st.volume_ml

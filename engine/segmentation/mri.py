@@ -1,8 +1,10 @@
 """Classical tissue segmentation of T1-weighted whole-body MRI (fat bright).
 
 Output classes (``LabelTable.named("tissues")``, HIT chapter 5): 0 = E (outside, lungs,
-cavities), 1 = BT (long bones), 2 = LT (muscle, organs, skin), 3 = SAT (subcutaneous fat),
-4 = IMVAT (intra-muscular and visceral fat). Value 5 (Skin) is not produced: the skin
+cavities), 1 = BT (HIT's bones, :data:`BT_BONES`: the long bones -- femur, tibia, fibula,
+humerus, radius, ulna -- and the hip bones; not the spine, ribs, skull, hands or feet),
+2 = LT (muscle, organs, brain, skin, marrow of the bones BT leaves out), 3 = SAT
+(subcutaneous fat), 4 = IMVAT (intra-muscular and visceral fat). Value 5 (Skin) is not produced: the skin
 falls to LT or SAT by its intensity.
 
 Pipeline (:func:`segment_mri`), on the volume viewed in S-P-L ``[z, y, x]`` order so that
@@ -16,14 +18,28 @@ Pipeline (:func:`segment_mri`), on the volume viewed in S-P-L ``[z, y, x]`` orde
    radius ``cavity_min_radius_mm``) are cavities (lungs, gas) and stay E;
 3. fat vs lean: 2-class fuzzy c-means on the intensities of the body (histogram-weighted);
    fat where its membership exceeds ``fat_membership``;
-4. long bones: per axial slice, bright regions (mean above lean + ``marrow_level`` x
-   (fat - lean)) of marrow size enclosed by a ring of dark voxels (the cortex: darker than
-   ``cortex_level`` x lean, or a thin valley deeper than ``cortex_valley`` x lean below its
-   grey closing); ring plus marrow is bone; 3-D components shorter than
-   ``bone_min_length_mm`` along z are dropped;
+3b. head: the narrowest axial section ``head_min_mm`` .. ``head_max_mm`` below the top of the
+   body, between a wider head and wider shoulders (``neck_head_ratio``,
+   ``neck_shoulder_ratio``), is the neck; no bone search above it, and there fat deeper than
+   ``head_scalp_mm`` under the surface (or inside the lean envelope) is brain / skull marrow
+   and labelled LT (scalp and face fat stay SAT). Volumes without such a neck get no head rule;
+4. bones: per axial slice below the neck, (a) bright regions (mean above lean +
+   ``marrow_level`` x (fat - lean)) of marrow size enclosed by a ring of dark voxels (the
+   cortex: darker than ``cortex_level`` x lean, or a thin valley deeper than ``cortex_valley``
+   x lean below its grey closing; gaps bridged by a closing of ``cortex_gap_mm``), and (b)
+   bright regions split at those voxels whose one-voxel rim is at least
+   ``marrow_rim_fraction`` darker than ``cortex_rim_level`` x lean and at most
+   ``marrow_rim_outside`` outside the body (a partial-volume cortex); bone = marrow, the
+   clearly dark voxels within ``cortex_max_mm`` and the valleys and darker-than-lean voxels
+   within ``cortex_rim_mm``, holes filled. Regions within ``spine_exclusion_mm`` of the body's
+   midline (spine, sacrum) and 3-D components shorter than ``bone_min_length_mm`` along z
+   (slices up to ``bone_gap_mm`` apart linked) are not BT: their marrow is labelled LT;
 5. SAT vs IMVAT: the lean-tissue envelope per axial slice (lean deeper than ``skin_mm``
    under the surface, small islands dropped, closed with a disk of ``envelope_closing_mm``
    and hole-filled): fat outside it is SAT, inside it IMVAT.
+
+Measured on 10 anatomical phantoms: ``benchmarks/segmentation_phantoms.py``
+(``benchmarks/results/mri_segmentation_phantoms.json``).
 """
 from __future__ import annotations
 
@@ -46,6 +62,14 @@ log = logging.getLogger(__name__)
 
 METHOD = "mri-classic"
 E, BT, LT, SAT, IMVAT = 0, 1, 2, 3, 4
+#: what BT covers (HIT's BT, thesis section 5.3): the long bones and the hip bones
+BT_BONES = ("long bones (femur, tibia, fibula, humerus, radius, ulna) and hip bones (os coxae), both "
+            "sides; not BT: sacrum, spine, ribs, scapulae, patellae, skull, hands, feet (spine marrow "
+            "and head tissue are labelled LT)")
+#: the phantom's (Rajagopal 2015) mesh names of those bones, for scoring against phantom truth
+LONG_BONE_NAMES = frozenset({"r_femur", "l_femur", "r_tibia", "l_tibia", "r_fibula", "l_fibula",
+                             "humerus_rv", "humerus_lv", "ulna_rv", "ulna_lv", "radius_rv", "radius_lv"})
+HIP_BONE_NAMES = frozenset({"r_pelvis", "l_pelvis"})
 
 
 @dataclass
@@ -74,7 +98,7 @@ class MriSegParams:
     fcm_m: float = 2.0
     #: fat where the fat membership exceeds this
     fat_membership: float = 0.5
-    #: detect long bones (cortical ring around fatty marrow)
+    #: detect BT: long bones and hip bones (cortical ring around fatty marrow)
     bones: bool = True
     #: voxels darker than this fraction of the lean (muscle) intensity are cortex candidates
     cortex_level: float = 0.55
@@ -86,16 +110,46 @@ class MriSegParams:
     #: marrow cross-section limits per axial slice (mm²)
     marrow_min_area_mm2: float = 15.0
     marrow_max_area_mm2: float = 3000.0
-    #: thickest cortex counted with the marrow (mm)
+    #: thickest cortex counted with the marrow (mm): clearly dark voxels this close to it
     cortex_max_mm: float = 6.0
-    #: bone components shorter than this along the body axis are dropped (mm)
+    #: marrow whose cortex ring is incomplete: a bright region whose one-voxel rim is at
+    #: least this fraction dark (below ``cortex_rim_level`` x lean); 1 = off
+    marrow_rim_fraction: float = 0.25
+    cortex_rim_level: float = 0.9
+    #: ... and at most this fraction outside the body (a bone just under the skin; SAT's rim
+    #: is largely outside)
+    marrow_rim_outside: float = 0.1
+    #: gaps in the cortex ring up to about twice this (mm) are bridged (closing radius); 0 = off
+    cortex_gap_mm: float = 4.0
+    #: valley voxels and voxels darker than lean within this distance of the marrow are
+    #: cortex too (partial volume, mm)
+    cortex_rim_mm: float = 3.0
+    #: bone components shorter than this along the body axis are dropped (mm) ...
     bone_min_length_mm: float = 40.0
+    #: ... counting slices up to this far apart (mm) as connected (a joint end missed in a slice)
+    bone_gap_mm: float = 20.0
+    #: bright rimmed regions this close (mm, left-right) to the body's midline are the spine
+    #: and sacrum, not long bones; 0 = keep them
+    spine_exclusion_mm: float = 35.0
     #: lean within this depth under the body surface is skin, not muscle, for the envelope
     skin_mm: float = 3.0
     #: per-slice lean islands smaller than this do not shape the envelope (mm²)
     envelope_min_area_mm2: float = 150.0
     #: closing radius (mm) bridging gaps in the muscle wall
     envelope_closing_mm: float = 8.0
+    #: find the head (above the narrowest neck section) and label its deep tissue LT
+    head: bool = True
+    #: the neck is searched this far below the top of the head (mm) ...
+    head_min_mm: float = 120.0
+    head_max_mm: float = 320.0
+    #: ... as the narrowest axial section, at most this fraction of the widest head section
+    #: and of the widest section within ``head_shoulder_mm`` below it
+    neck_head_ratio: float = 0.75
+    neck_shoulder_ratio: float = 0.5
+    head_shoulder_mm: float = 250.0
+    #: in the head, fat deeper than this under the surface (per axial slice) is not SAT but
+    #: brain / skull marrow, labelled LT (the scalp and face fat stay SAT)
+    head_scalp_mm: float = 10.0
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> "MriSegParams":
@@ -245,8 +299,6 @@ def segment_mri(image: Image, params: MriSegParams | None = None,
     view = canonical_view(image.geometry)
     sp = view.spacing(image.geometry)  # (z, y, x) mm
     vol = np.nan_to_num(_to_canonical(image.array, view).astype(np.float32))
-    voxel_ml = float(np.prod(sp)) / 1000.0
-    nz = vol.shape[0]
 
     def smooth(a: NDArray) -> NDArray[np.float32]:
         if params.smoothing_mm <= 0:
@@ -270,6 +322,23 @@ def segment_mri(image: Image, params: MriSegParams | None = None,
             warnings.append("SimpleITK is not installed: bias-field correction skipped")
     measured["bias_field_range"] = field_range
     cancel.raise_if_cancelled()
+    out = _tissues(sm, sp, params, progress, cancel, measured, warnings, image.name)
+    for w in warnings:
+        log.warning("%s: %s", image.name, w)
+    progress(1.0, "tissues done")
+    return LabelMap(_from_canonical(out, view), image.geometry, LabelTable.named("tissues"),
+                    name=f"{image.name} tissues",
+                    provenance=make_provenance(METHOD, asdict(params), measured=measured,
+                                               warnings=warnings, input=image.name, bt_covers=BT_BONES))
+
+
+def _tissues(sm: NDArray[np.float32], sp: NDArray, params: MriSegParams, progress: Progress,
+             cancel: CancelToken, measured: dict[str, Any], warnings: list[str], name: str
+             ) -> NDArray[np.uint8]:
+    """Steps 2-5 on the bias-corrected, smoothed volume ``sm`` (canonical ``[z, y, x]``, spacing
+    ``sp`` mm): the label array in the same order; fills ``measured`` and ``warnings``."""
+    voxel_ml = float(np.prod(sp)) / 1000.0
+    nz = sm.shape[0]
 
     # 2. body mask ---------------------------------------------------------------------
     progress(0.35, "body mask")
@@ -278,7 +347,7 @@ def segment_mri(image: Image, params: MriSegParams | None = None,
     bright = sm > thr
     lab, n = ndi.label(bright)
     if n == 0:
-        raise InputError(f"no body found in {image.name!r}: nothing above the threshold {thr:.4g}")
+        raise InputError(f"no body found in {name!r}: nothing above the threshold {thr:.4g}")
     vols = np.bincount(lab.ravel(), minlength=n + 1)
     vols[0] = 0
     keep = vols * voxel_ml >= params.body_min_component_ml
@@ -326,45 +395,116 @@ def segment_mri(image: Image, params: MriSegParams | None = None,
     fat = body & (u_fat > params.fat_membership)
     cancel.raise_if_cancelled()
 
+    # 3b. the head ----------------------------------------------------------------------
+    head = _neck_index(filled, sp, params) if params.head else None
+    measured["neck_index"] = head
+    bone_zone = np.ones(nz, dtype=bool)
+    if head is not None:
+        bone_zone[head + 1:] = False
+
     # 4. long bones --------------------------------------------------------------------
     bone = np.zeros_like(body)
+    other_bone = np.zeros_like(body)
     if params.bones:
         progress(0.6, "long bones")
-        bone = _long_bones(sm, body, float(centres[0]), float(centres[1]), sp, params, cancel)
+        bone, other_bone = _long_bones(sm, body & bone_zone[:, None, None], filled, float(centres[0]), float(centres[1]), sp, params, cancel)
         measured["bone_ml"] = float(bone.sum() * voxel_ml)
     cancel.raise_if_cancelled()
 
     # 5. SAT vs IMVAT at the lean envelope ---------------------------------------------
     progress(0.8, "SAT vs IMVAT")
+    fat &= ~other_bone
     lean = body & ~fat & ~bone
     core = ndi.binary_erosion(filled, structure=_ball(params.skin_mm, sp), border_value=1)
     deep = (lean & core) | bone | cavity
     inside = _envelope(deep, sp, params, cancel)
-    out = np.zeros(vol.shape, dtype=np.uint8)
+    out = np.zeros(sm.shape, dtype=np.uint8)
     out[lean] = LT
     out[fat & ~bone & ~inside] = SAT
     out[fat & ~bone & inside] = IMVAT
     out[bone] = BT
+    if head is not None:
+        k = head + 1
+        brain = np.zeros_like(fat[k:])
+        for z in range(brain.shape[0]):
+            depth = ndi.distance_transform_edt(np.pad(filled[k + z], 1), sampling=sp[1:])[1:-1, 1:-1]
+            brain[z] = fat[k + z] & ((depth > params.head_scalp_mm) | inside[k + z])
+        out[k:][brain] = LT
+        measured["head_relabelled_ml"] = float(brain.sum() * voxel_ml)
     counts = np.bincount(out.ravel(), minlength=5)
     measured["volumes_ml"] = {n_: float(counts[v] * voxel_ml) for v, n_ in
                               ((BT, "BT"), (LT, "LT"), (SAT, "SAT"), (IMVAT, "IMVAT"))}
-    for w in warnings:
-        log.warning("%s: %s", image.name, w)
-    progress(1.0, "tissues done")
-    return LabelMap(_from_canonical(out, view), image.geometry, LabelTable.named("tissues"),
-                    name=f"{image.name} tissues",
-                    provenance=make_provenance(METHOD, asdict(params), measured=measured,
-                                               warnings=warnings, input=image.name))
+    return out
 
 
-def _long_bones(sm: NDArray, body: NDArray, lean_c: float, fat_c: float, sp: NDArray,
-                params: MriSegParams, cancel: CancelToken) -> NDArray[np.bool_]:
-    """Cortical rings (dark) enclosing fatty marrow, per axial slice, kept if long in z."""
+def _neck_index(filled: NDArray[np.bool_], sp: NDArray, params: MriSegParams) -> int | None:
+    """Canonical z index of the narrowest neck section (the head lies above it), or None
+    when the volume shows no head: no section narrow enough at ``head_min_mm`` ..
+    ``head_max_mm`` below the top, between a wider head and wider shoulders, or a neck or
+    head section in more than one piece (arms raised above the head)."""
+    area = filled.sum(axis=(1, 2)) * float(sp[1] * sp[2])  # mm² per axial slice
+    occupied = np.flatnonzero(area >= 2000.0)  # 20 cm²: more than a slice through the crown
+    if occupied.size == 0:
+        return None
+    top = int(occupied[-1])
+    lo = top - int(round(params.head_max_mm / sp[0]))
+    hi = top - int(round(params.head_min_mm / sp[0]))
+    if lo < 1 or hi <= lo:
+        return None
+    band = area[lo:hi + 1]
+    near = np.flatnonzero(band <= 1.1 * band.min())
+    k = lo + int(near[-1])  # the highest of the narrowest sections
+    below = area[max(0, k - int(round(params.head_shoulder_mm / sp[0]))):k]
+    if below.size == 0 or area[k] > params.neck_head_ratio * area[k:top + 1].max() \
+            or area[k] > params.neck_shoulder_ratio * below.max():
+        return None
+    # one neck and one head, not two raised arms and hands
+    widest = k + int(np.argmax(area[k:top + 1]))
+    for z in (k, widest):
+        lab, n = ndi.label(filled[z])
+        sizes = np.bincount(lab.ravel())[1:] * float(sp[1] * sp[2])
+        if np.count_nonzero(sizes >= 0.2 * area[z]) != 1:
+            return None
+    return k
+
+
+def _rimmed_marrow(sm: NDArray, body: NDArray, outside: NDArray, cut: NDArray, marrow_min: float,
+                   lean_c: float, min_px: float, max_px: float, params: MriSegParams) -> NDArray[np.bool_]:
+    """One axial slice: bright regions (above ``marrow_min``, split at the dark / valley voxels
+    ``cut``) of marrow size whose one-voxel rim is at least ``marrow_rim_fraction`` dark
+    (below ``cortex_rim_level`` x lean) and never outside the body: marrow in a cortex that
+    partial volume has left incomplete. Fat lobules in muscle have a lean rim, SAT touches
+    the skin."""
+    cross = ndi.generate_binary_structure(2, 1)
+    lab, n = ndi.label(body & (sm > marrow_min) & ~cut, structure=cross)
+    if n == 0:
+        return np.zeros_like(body)
+    grown = ndi.grey_dilation(lab, footprint=cross)
+    rim = (lab == 0) & (grown > 0)
+    owner = grown[rim]
+    total = np.bincount(owner, minlength=n + 1)
+    dark = np.bincount(owner, weights=(sm[rim] < params.cortex_rim_level * lean_c), minlength=n + 1)
+    out = np.bincount(owner, weights=outside[rim], minlength=n + 1)
+    area = np.bincount(lab.ravel(), minlength=n + 1)
+    ok = (area >= min_px) & (area <= max_px) & (out <= params.marrow_rim_outside * total) \
+        & (dark - out >= params.marrow_rim_fraction * np.maximum(total, 1))
+    ok[0] = False
+    return ok[lab]
+
+
+def _long_bones(sm: NDArray, body: NDArray, filled: NDArray, lean_c: float, fat_c: float, sp: NDArray,
+                params: MriSegParams, cancel: CancelToken) -> tuple[NDArray[np.bool_], NDArray[np.bool_]]:
+    """(long bones, other bones): cortical rings (dark) around fatty marrow per axial slice,
+    long bones kept if long in z and off the midline; the rest (spine, sacrum, short
+    pieces of ribs and scapulae) is returned as other bone (labelled LT: marrow is not fat)."""
     marrow_min = lean_c + params.marrow_level * (fat_c - lean_c)
     dark_abs = body & (sm < params.cortex_level * lean_c)
     px_area = float(sp[1] * sp[2])
     min_px, max_px = params.marrow_min_area_mm2 / px_area, params.marrow_max_area_mm2 / px_area
     ring_grow = _disk((params.cortex_max_mm / sp[1], params.cortex_max_mm / sp[2]))
+    rim_grow = _disk((params.cortex_rim_mm / sp[1], params.cortex_rim_mm / sp[2]))
+    gap_grow = _disk((params.cortex_gap_mm / sp[1], params.cortex_gap_mm / sp[2]))
+    gap_pad = max(gap_grow.shape) // 2 + 1
     bone = np.zeros_like(body)
     for z in range(sm.shape[0]):
         if z % 16 == 0:
@@ -374,28 +514,56 @@ def _long_bones(sm: NDArray, body: NDArray, lean_c: float, fat_c: float, sp: NDA
         valley = ndi.grey_closing(sm[z], footprint=ring_grow) - sm[z]
         d = dark_abs[z] | (body[z] & (valley > params.cortex_valley * lean_c))
         ring = ndi.binary_closing(d, iterations=1) | d
+        if params.cortex_gap_mm > 0:  # bridge gaps that partial volume leaves in the cortex
+            ring |= ndi.binary_closing(np.pad(d, gap_pad), structure=gap_grow)[gap_pad:-gap_pad, gap_pad:-gap_pad]
         enclosed = ndi.binary_fill_holes(ring) & ~ring
         lab, n = ndi.label(enclosed)
-        if n == 0:
+        marrow = np.zeros_like(enclosed)
+        if n:
+            idx = np.arange(1, n + 1)
+            area = np.bincount(lab.ravel(), minlength=n + 1)[1:]
+            mean = np.asarray(ndi.mean(sm[z], lab, idx))
+            ok = np.zeros(n + 1, dtype=bool)
+            ok[1:] = (area >= min_px) & (area <= max_px) & (mean > marrow_min)
+            marrow = ok[lab]
+        if params.marrow_rim_fraction < 1.0:
+            marrow |= _rimmed_marrow(sm[z], body[z], ~filled[z], d, marrow_min, lean_c, min_px, max_px, params)
+        if not marrow.any():
             continue
-        idx = np.arange(1, n + 1)
-        area = np.bincount(lab.ravel(), minlength=n + 1)[1:]
-        mean = np.asarray(ndi.mean(sm[z], lab, idx))
-        ok = np.zeros(n + 1, dtype=bool)
-        ok[1:] = (area >= min_px) & (area <= max_px) & (mean > marrow_min)
-        if not ok.any():
-            continue
-        marrow = ok[lab]
-        cortex = ndi.binary_dilation(marrow, structure=ring_grow) & ring
-        bone[z] = marrow | cortex
-    lab, n = ndi.label(bone)
+        # cortex: clearly dark voxels up to cortex_max_mm from the marrow, valleys and voxels
+        # darker than muscle (partial volume) within cortex_rim_mm
+        near = ndi.binary_dilation(marrow, structure=rim_grow)
+        cortex = (ndi.binary_dilation(marrow, structure=ring_grow) & dark_abs[z]) | (near & ring)
+        rim = near & body[z] & (sm[z] < lean_c)
+        bone[z] = ndi.binary_fill_holes(marrow | cortex | rim)
+    other = np.zeros_like(bone)
+    if params.spine_exclusion_mm > 0 and bone.any():
+        # the spine (and sacrum) lie on the body's midline, long bones never do
+        x_mid = float(np.mean(np.nonzero(body)[2]))
+        half = params.spine_exclusion_mm / float(sp[2])
+        for z in np.flatnonzero(bone.any(axis=(1, 2))):
+            lab, n = ndi.label(bone[z])
+            cx = np.asarray(ndi.center_of_mass(bone[z], lab, np.arange(1, n + 1)))[:, 1]
+            drop = np.zeros(n + 1, dtype=bool)
+            drop[1:] = np.abs(cx - x_mid) < half
+            other[z] |= drop[lab]
+            bone[z] &= ~drop[lab]
+    # long in z: 3-D components, linked across up to ``bone_gap_mm`` of slices that missed them
+    gap = int(params.bone_gap_mm // sp[0])
+    link = bone
+    if gap > 0:
+        line = np.zeros((2 * gap + 1, 1, 1), dtype=bool)
+        line[:, 0, 0] = True
+        link = bone | ndi.binary_closing(np.pad(bone, ((gap, gap), (0, 0), (0, 0))), structure=line)[gap:-gap]
+    lab, n = ndi.label(link)
     if n:
         objs = ndi.find_objects(lab)
         keep = np.zeros(n + 1, dtype=bool)
         for i, sl in enumerate(objs, start=1):
             keep[i] = (sl[0].stop - sl[0].start) * sp[0] >= params.bone_min_length_mm
-        bone = keep[lab]
-    return bone
+        other |= bone & ~keep[lab]
+        bone &= keep[lab]
+    return bone, other
 
 
 def _envelope(deep: NDArray[np.bool_], sp: NDArray, params: MriSegParams,

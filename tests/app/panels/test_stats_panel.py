@@ -71,3 +71,19 @@ def test_dxa_masks_report_areas(window, dxa_study, qtbot):
     assert float(_cell(panel, 0, 2)) == round(n * sp[0] * sp[1] / 100.0, 3)
     bone = dxa_study.dxa.bone.array[0]
     assert float(_cell(panel, 0, 4)) == round(float(bone[layer.array[0] == 1].mean()), 2)  # the bone image
+
+
+def test_caption_says_which_bones_bt_covers(window, volume_study_no_mesh, qtbot):
+    from intus.engine.segmentation.mri import BT_BONES
+
+    win = window
+    win.set_study(volume_study_no_mesh)
+    layer = win.doc.layers.by_name("tissues")
+    old = layer.labelmap.provenance
+    layer.labelmap.provenance = {**(old or {}), "method": "mri-classic", "bt_covers": BT_BONES}
+    try:
+        win.layer_panel.select(layer)
+        win.stats_panel.refresh(now=True)
+        assert "BT covers: long bones (femur" in win.stats_panel.caption.text()
+    finally:
+        layer.labelmap.provenance = old

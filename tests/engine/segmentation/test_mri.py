@@ -157,8 +157,8 @@ def demo_result(demo):
 
 
 def test_tissue_dice_on_demo_study(demo, demo_result):
-    """Dice per tissue against the demo's truth (measured on seed 0: BT 0.44, LT 0.91
-    (0.94 with the truth's skin counted as LT), SAT 0.97, IMVAT 0.76, body 0.99).
+    """Dice per tissue against the demo's truth (measured on seed 0: BT 0.56, LT 0.92
+    (0.94 with the truth's skin counted as LT), SAT 0.97, IMVAT 0.91, body 0.99).
 
     The truth's BT holds every bone (ribs, vertebrae, skull, hands, feet) while the method
     finds long bones only, and its Skin (5) is a class of its own, which the method gives
@@ -205,3 +205,144 @@ def test_cancel_inside_n4(mri_phantom):
     with pytest.raises(JobCancelled):
         segment_mri(mri_phantom.image, progress=Progress(cb), cancel=tok)
     assert any("N4" in m for m in seen)
+
+
+# -- labels worth training on: long bones, spine, head (an analytic body at 2 x 2 x 10 mm) ------
+#: T1-like intensities of the anatomical phantoms (engine.phantom.render_mri.T1)
+_T1 = {"air": 10.0, "fat": 900.0, "muscle": 350.0, "cortical": 60.0, "marrow": 700.0}
+OTHER_BONE = 9  # truth value of bone that BT does not cover (spine)
+
+
+def make_body_phantom(seed: int = 0, supersample: int = 4):
+    """Legs with long bones (2.5 mm cortex: a partial-volume ring at 2 mm voxels, a wider joint
+    end), a trunk with visceral fat and a vertebral body on the midline, a neck and a head whose
+    skull holds marrow-bright tissue (as the phantoms' filled skull does); 2 x 2 x 10 mm,
+    bias field and Rician noise. Returns (image, truth with OTHER_BONE for the spine, head
+    mask)."""
+    rng = np.random.default_rng(seed)
+    nz, ny, nx, s = 56, 110, 170, supersample
+    y, x = np.mgrid[0:ny * s, 0:nx * s].astype(np.float64)
+    y = ((y + 0.5) / s - ny / 2) * 2.0  # mm
+    x = ((x + 0.5) / s - nx / 2) * 2.0
+    r = lambda cx, cy: np.hypot(x - cx, y - cy)  # noqa: E731
+    inten = np.zeros((nz, ny, nx), np.float32)
+    truth = np.zeros((nz, ny, nx), np.uint8)
+    head = np.zeros((nz, ny, nx), bool)
+    for z in range(nz):
+        # 0 air, 1 SAT, 2 muscle, 3/4 long bone cortex/marrow, 5 IMVAT, 6/7 spine cortex/marrow,
+        # 8 brain (marrow-bright, truth LT), 9 skull cortex
+        mat = np.zeros((ny * s, nx * s), np.uint8)
+        if z < 24:  # legs
+            for side in (-1, 1):
+                cx = side * 90.0
+                rr = r(cx, 0.0)
+                mat[rr <= 58] = 1
+                mat[rr <= 48] = 2
+                for bx, by in ((18, -20), (-22, 14), (5, 28)):
+                    mat[r(cx + side * bx, by) <= 4.5] = 5
+                rb = 28.0 if 9 <= z <= 11 else 13.0  # the knee: a wide bone end
+                rb_ = r(cx - side * 6, 4.0)
+                mat[rb_ <= rb] = 3
+                mat[rb_ <= rb - 2.5] = 4
+        elif z < 36:  # trunk
+            e = ((x / 150) ** 2 + (y / 100) ** 2)
+            mat[e <= 1] = 1
+            mat[((x / 138) ** 2 + (y / 88) ** 2) <= 1] = 2
+            for bx, by, br in ((-55, -20, 16), (50, -30, 13), (10, -45, 10)):
+                mat[r(bx, by) <= br] = 5
+            mat[r(0, 50) <= 17] = 6
+            mat[r(0, 50) <= 14.5] = 7
+        elif z < 38:  # neck
+            mat[r(0, 0) <= 52] = 1
+            mat[r(0, 0) <= 45] = 2
+        else:  # head: 180 mm of an ellipsoid
+            h = (z - 38 + 0.5) * 10.0
+            rad = 90.0 * np.sqrt(max(0.0, 1 - ((h - 90.0) / 100.0) ** 2))
+            if rad > 0:
+                rr = r(0, 0)
+                mat[rr <= rad] = 1
+                mat[rr <= rad - 5] = 9
+                mat[rr <= rad - 9] = 8
+            head[z] = True
+        cls = {0: E_, 1: SAT, 2: LT, 3: BT, 4: BT, 5: IMVAT, 6: OTHER_BONE, 7: OTHER_BONE, 8: LT, 9: OTHER_BONE}
+        val = {0: "air", 1: "fat", 2: "muscle", 3: "cortical", 4: "marrow", 5: "fat", 6: "cortical", 7: "marrow",
+               8: "marrow", 9: "cortical"}
+        sig = np.zeros(mat.shape, np.float32)
+        for m, name in val.items():
+            sig[mat == m] = _T1[name]
+        inten[z] = sig.reshape(ny, s, nx, s).mean(axis=(1, 3))
+        # truth: the class with the largest fraction of the voxel
+        lut = np.array([cls[m] for m in range(len(cls))], np.uint8)
+        frac = np.stack([(lut[mat] == c).reshape(ny, s, nx, s).mean(axis=(1, 3))
+                         for c in (E_, BT, LT, SAT, IMVAT, OTHER_BONE)])
+        truth[z] = np.array([E_, BT, LT, SAT, IMVAT, OTHER_BONE], np.uint8)[np.argmax(frac, axis=0)]
+    zz, yy, xx = np.meshgrid(np.linspace(-1, 1, nz), np.linspace(-1, 1, ny), np.linspace(-1, 1, nx), indexing="ij")
+    inten *= np.exp(0.12 * xx + 0.08 * yy - 0.1 * zz).astype(np.float32)
+    sig = np.hypot(inten + rng.normal(0, 12.0, inten.shape), rng.normal(0, 12.0, inten.shape))
+    geo = Geometry(origin=(-nx + 1.0, -ny + 1.0, -500.0), spacing=(2.0, 2.0, 10.0))
+    return Image(sig.astype(np.float32), geo, name="body phantom", modality="MR"), truth, head & (truth > 0)
+
+
+E_ = 0
+
+
+@pytest.fixture(scope="module")
+def body():
+    img, truth, head = make_body_phantom()
+    return img, truth, head, segment_mri(img)
+
+
+def test_long_bones_found_spine_left_out(body):
+    img, truth, head, lm = body
+    a = lm.array
+    bt = dice(a == BT, truth == BT)
+    spine = truth == OTHER_BONE
+    print(f"body phantom: BT Dice {bt:.3f}, spine as LT {(a[spine] == LT).mean():.3f}")
+    assert bt >= 0.9  # measured 0.972 (seeds 0 and 1); the method before the rim rule: 0.835
+    assert (a[spine] == BT).mean() <= 0.05  # the spine is not BT ...
+    assert (a[spine] == LT).mean() >= 0.7  # ... and its marrow is not fat
+    knee = np.zeros_like(spine)
+    knee[9:12] = True
+    assert (a[knee & (truth == BT)] == BT).mean() >= 0.6  # the wide joint end too
+    assert "femur" in lm.provenance["bt_covers"] and "hip" in lm.provenance["bt_covers"]
+
+
+def test_imvat_and_head_not_fat(body):
+    img, truth, head, lm = body
+    a = lm.array
+    imvat = dice(a == IMVAT, truth == IMVAT)
+    fat = (a == SAT) | (a == IMVAT)
+    head_fat, head_fat_truth = fat[head].mean(), ((truth == SAT) | (truth == IMVAT))[head].mean()
+    brain = head & (truth == LT)
+    print(f"body phantom: IMVAT Dice {imvat:.3f}, head fat {head_fat:.3f} (truth {head_fat_truth:.3f}), "
+          f"brain as LT {(a[brain] == LT).mean():.3f}, LT {dice(a == LT, truth == LT):.3f}, "
+          f"SAT {dice(a == SAT, truth == SAT):.3f}")
+    assert imvat >= 0.8  # measured 0.900 (seeds 0 and 1); before: 0.176 (spine marrow and brain as fat)
+    assert head_fat <= head_fat_truth + 0.05  # before: 0.884 of the head fat, truth 0.123
+    assert (a[brain] == LT).mean() >= 0.9
+    assert dice(a == SAT, truth == SAT) >= 0.9 and dice(a == LT, truth == LT) >= 0.9
+    assert lm.provenance["measured"]["neck_index"] is not None
+
+
+def test_no_head_rule_without_a_head(body):
+    img, truth, head, _ = body
+    legs = Image(img.array[:30], img.geometry, "legs and belly")
+    lm = segment_mri(legs, MriSegParams(bias_correction=False))
+    assert lm.provenance["measured"]["neck_index"] is None
+    assert "head_relabelled_ml" not in lm.provenance["measured"]
+
+
+def test_neck_found_only_between_one_head_and_the_shoulders():
+    from intus.engine.segmentation.mri import _neck_index
+
+    sp = np.array([10.0, 2.0, 2.0])
+    y, x = np.mgrid[0:110, 0:170]
+    y, x = (y - 55) * 2.0, (x - 85) * 2.0
+    disk = lambda cx, rad: np.hypot(x - cx, y) <= rad  # noqa: E731
+    trunk = (x / 150) ** 2 + (y / 100) ** 2 <= 1
+    head = np.stack([trunk] * 20 + [disk(0, 50)] * 2 + [disk(0, 85)] * 18)
+    assert _neck_index(head, sp, MriSegParams()) in (20, 21)
+    # arms raised above the head: two forearms and two hands, no neck
+    arms = np.stack([trunk] * 20 + [disk(-110, 30) | disk(110, 30)] * 2 + [disk(-110, 45) | disk(110, 45)] * 18)
+    assert _neck_index(arms, sp, MriSegParams()) is None
+    assert _neck_index(np.stack([trunk] * 40), sp, MriSegParams()) is None  # no head in view
