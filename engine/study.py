@@ -9,6 +9,8 @@ Layout of a study folder (all paths in the manifest are relative to it)::
     dxa/soft.nii.gz, dxa/bone.nii.gz   a DXA scan (2-D images as one-slice NIfTI)
     fits/NAME/            fitted bodies (:class:`engine.fitting.store.BodyFitResult`: fit.json,
                           fit.npz, metrics.json, body.ply, result.json)
+    predictions/NAME/     predictors' results (:class:`engine.prediction.Prediction`:
+                          prediction.json with settings and provenance, meshes/, export/...)
 
 Extra files (a DICOM series, ground truth) may live beside them and be listed under
 ``"files"`` for reference. A save is atomic as a whole (:meth:`Study.save`): the new version
@@ -32,10 +34,14 @@ from .dxa import DxaScan
 from .errors import InputError
 from .image import Image
 from .labels import LabelMap, LabelTable
+from .manifest import json_default, read_json  # noqa: F401  (json_default: public here too)
+from .manifest import item_path as _item_path
+from .manifest import slug as _slug
 from .mesh import Mesh
 
 if TYPE_CHECKING:
     from .fitting.store import BodyFitResult
+    from .prediction import Prediction
 
 log = logging.getLogger(__name__)
 
@@ -48,7 +54,7 @@ class Study:
     """Scans, label maps, meshes, a DXA scan and fitted bodies of one subject, with provenance.
 
     ``fits``: :class:`~engine.fitting.store.BodyFitResult` objects (loading a study with fits
-    imports torch).
+    imports torch). ``predictions``: :class:`~engine.prediction.Prediction` objects.
     """
 
     name: str = "study"
@@ -57,14 +63,18 @@ class Study:
     meshes: list[Mesh] = field(default_factory=list)
     dxa: DxaScan | None = None
     fits: list[BodyFitResult] = field(default_factory=list)
+    predictions: list[Prediction] = field(default_factory=list)
     files: dict[str, str] = field(default_factory=dict)
     provenance: dict[str, Any] = field(default_factory=dict)
+    #: how the app showed the study (layer order, visibility, opacity, window/level...):
+    #: JSON kept verbatim in the manifest, never read by the engine
+    view: dict[str, Any] = field(default_factory=dict)
     root: Path | None = None
     warnings: list[str] = field(default_factory=list)
 
     @property
     def is_empty(self) -> bool:
-        return not (self.images or self.labels or self.meshes or self.dxa or self.fits)
+        return not (self.images or self.labels or self.meshes or self.dxa or self.fits or self.predictions)
 
     # -- persistence -------------------------------------------------------------------
     def save(self, folder: str | Path) -> Path:
@@ -114,6 +124,8 @@ class Study:
             if p != live:
                 shutil.rmtree(p, ignore_errors=True)
         self.root = root
+        for pred, it in zip(self.predictions, manifest["items"]["predictions"]):
+            pred.source = root / it["path"]
         return root / MANIFEST
 
     def _write_items(self, stage: Path) -> tuple[dict[str, Any], list[str]]:
@@ -133,7 +145,8 @@ class Study:
             used.add(rel.lower())
             return rel
 
-        items: dict[str, Any] = {"images": [], "labels": [], "meshes": [], "dxa": None, "fits": []}
+        items: dict[str, Any] = {"images": [], "labels": [], "meshes": [], "dxa": None, "fits": [],
+                                 "predictions": []}
         placed: list[str] = []
         for img in self.images:
             rel = unique("images", img.name, ".nii.gz")
@@ -164,6 +177,11 @@ class Study:
             fit.save(stage / rel)
             items["fits"].append({"name": fit.name, "path": rel, "kind": fit.kind, "metrics": fit.metrics})
             placed.append(rel)
+        for pred in self.predictions:
+            rel = unique("predictions", pred.name, "")
+            pred.save(stage / rel)
+            items["predictions"].append({"name": pred.name, "path": rel, "predictor": pred.predictor})
+            placed.append(rel)
         return items, placed
 
     def _manifest(self, items: dict[str, Any]) -> dict[str, Any]:
@@ -175,6 +193,7 @@ class Study:
             "items": items,
             "files": self.files,
             "provenance": self.provenance,
+            "view": self.view,
         }
 
     @classmethod
@@ -204,25 +223,18 @@ class Study:
             raise InputError("no study.json manifest here", root)
         if why is not None:
             raise InputError(f"study manifest cannot be opened: {why}", path)
-        if path.stat().st_size > MAX_MANIFEST_BYTES:
-            raise InputError(f"study manifest is larger than {MAX_MANIFEST_BYTES >> 20} MB: "
-                             "not a manifest Intus wrote", path)
-        try:
-            manifest = json.loads(path.read_text(encoding="utf-8"))
-        except FileNotFoundError:
-            raise InputError("no study.json manifest here", root) from None
-        except (OSError, ValueError, RecursionError) as e:
-            raise InputError(f"study manifest is unreadable: {e}", path) from e
+        manifest = read_json(path, "no study.json manifest here", "study manifest")
         if not isinstance(manifest, dict) or manifest.get("format") != "intus-study":
             raise InputError("not an Intus study manifest", path)
         items = _manifest_dict(manifest, "items", path)
-        for key in ("images", "labels", "meshes", "fits"):
+        for key in ("images", "labels", "meshes", "fits", "predictions"):
             if not isinstance(items.get(key) or [], list) or not all(
                     isinstance(it, dict) for it in items.get(key) or []):
                 raise InputError(f"study manifest: 'items.{key}' must be a list of objects", path)
         st = cls(name=str(manifest.get("name", root.name)), root=root,
                  files=_manifest_dict(manifest, "files", path),
-                 provenance=_manifest_dict(manifest, "provenance", path))
+                 provenance=_manifest_dict(manifest, "provenance", path),
+                 view=_manifest_dict(manifest, "view", path))
         for it in items.get("images") or []:
             img = read_image(_item_path(root, it, "path", path))
             img.name, img.modality = str(it.get("name", img.name)), str(it.get("modality", img.modality))
@@ -253,11 +265,18 @@ class Study:
                 fit = BodyFitResult.load(_item_path(root, it, "path", path))
                 fit.name = it.get("name", fit.name)
                 st.fits.append(fit)
+        if items.get("predictions"):
+            from .prediction import Prediction
+
+            for it in items["predictions"]:
+                pred = Prediction.load(_item_path(root, it, "path", path))
+                pred.name = str(it.get("name", pred.name))
+                st.predictions.append(pred)
         return st
 
 
-#: a manifest Intus writes is a few kB; anything this large is not one
-MAX_MANIFEST_BYTES = 64 << 20
+
+
 
 
 def _manifest_dict(manifest: dict, key: str, path: Path) -> dict:
@@ -268,22 +287,12 @@ def _manifest_dict(manifest: dict, key: str, path: Path) -> dict:
     return value
 
 
-def _item_path(root: Path, item: dict, key: str, manifest_path: Path) -> Path:
-    """The file an item of the manifest names: a relative path inside the study folder."""
-    rel = item.get(key)
-    if not isinstance(rel, str) or not rel:
-        raise InputError(f"study manifest: an item has no {key!r} file", manifest_path)
-    norm = os.path.normpath(rel)
-    if os.path.isabs(norm) or norm == ".." or norm.startswith(".." + os.sep) or "\x00" in rel:
-        raise InputError(f"study manifest: item file {rel!r} lies outside the study folder",
-                         manifest_path)
-    return root / norm
 
 
 #: hidden folder a save writes its new version into (:meth:`Study.save`)
 STAGE_PREFIX = ".intus-save-"
 #: where items live: only paths under these are ever deleted as superseded
-_ITEM_DIRS = ("images", "labels", "meshes", "dxa", "fits")
+_ITEM_DIRS = ("images", "labels", "meshes", "dxa", "fits", "predictions")
 
 
 def _dumps(manifest: dict[str, Any]) -> str:
@@ -297,8 +306,8 @@ def _norm(rel: str) -> str:
 def _rebase(manifest: dict[str, Any], prefix: str) -> dict[str, Any]:
     """The manifest with every item path under ``prefix/`` (the staging folder)."""
     items = json.loads(_dumps(manifest["items"]))
-    for key in ("images", "labels", "meshes", "fits"):
-        for it in items[key]:
+    for key in ("images", "labels", "meshes", "fits", "predictions"):
+        for it in items.get(key) or []:
             it["path"] = f"{prefix}/{it['path']}"
     if items["dxa"]:
         for k in ("soft", "bone"):
@@ -311,7 +320,7 @@ def _previous_items(root: Path) -> set[str]:
     try:
         manifest = json.loads((root / MANIFEST).read_text(encoding="utf-8"))
         items = manifest["items"]
-        rels = [it["path"] for k in ("images", "labels", "meshes", "fits") for it in items.get(k) or []]
+        rels = [it["path"] for k in ("images", "labels", "meshes", "fits", "predictions") for it in items.get(k) or []]
         if items.get("dxa"):
             rels += [items["dxa"]["soft"], items["dxa"]["bone"]]
     except (OSError, ValueError, KeyError, TypeError, AttributeError, RecursionError):
@@ -391,19 +400,5 @@ def is_study_folder(path: str | Path) -> bool:
     return (p / MANIFEST).is_file() if p.is_dir() else p.name == MANIFEST
 
 
-def _slug(name: str) -> str:
-    s = "".join(c if c.isalnum() or c in "-_" else "_" for c in name.strip())
-    return s or "item"
 
 
-def json_default(o: Any) -> Any:
-    """``json.dumps`` default for numpy scalars and arrays and paths."""
-    import numpy as np
-
-    if isinstance(o, np.generic):
-        return o.item()
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    if isinstance(o, Path):
-        return str(o)
-    raise TypeError(f"not JSON serialisable: {type(o).__name__}")
