@@ -119,7 +119,7 @@ class CanonicalView:
 
     def apply(self, array: NDArray) -> NDArray:
         """A view (no copy) of ``array`` in canonical ``[z, y, x]`` order."""
-        v = np.transpose(array, self.axes)
+        v = np.transpose(array, tuple(self.axes) + tuple(range(3, np.ndim(array))))  # trailing: RGB
         sl = tuple(slice(None, None, -1) if f else slice(None) for f in self.flips)
         return v[sl]
 

@@ -36,7 +36,7 @@ from scipy import ndimage as ndi
 
 from ..dxa import DxaScan
 from ..errors import InputError
-from ..image import Image
+from ..image import Image, require_grayscale
 from ..jobs import CancelToken, Job, Progress, no_progress
 from ..labels import LabelMap
 from ..mesh import Mesh
@@ -171,10 +171,13 @@ def fill_body(mask: NDArray, axial_axis: int = 0) -> NDArray[np.bool_]:
     return np.moveaxis(m, 0, axial_axis)
 
 
-def body_mask(image: Image, smoothing_mm: float = 2.0, threshold: float | None = None) -> NDArray[np.bool_]:
+def body_mask(image: Image, smoothing_mm: float = 2.0, threshold: float | None = None, *,
+              channel: str | None = None) -> NDArray[np.bool_]:
     """A body mask of an MRI volume by threshold: Gaussian smoothing (``smoothing_mm``
     sigma), ``threshold`` (default: the first of three multi-Otsu classes, as
-    ``segment_mri``), the largest component, holes filled (:func:`fill_body`)."""
+    ``segment_mri``), the largest component, holes filled (:func:`fill_body`). A colour
+    image needs ``channel`` (``"luminance"``, ``"r"``, ``"g"``, ``"b"``)."""
+    image = require_grayscale(image, "the body mask", channel)
     from ..segmentation.mri import _threshold_multiotsu
 
     a = np.nan_to_num(np.asarray(image.array, np.float32))

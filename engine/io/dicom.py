@@ -52,6 +52,9 @@ _LONG_VRS = {b"OB", b"OD", b"OF", b"OL", b"OV", b"OW", b"SQ", b"SV", b"UC", b"UN
              b"UT", b"UV"}
 _COLOUR = ("RGB", "YBR_FULL", "YBR_FULL_422", "YBR_ICT", "YBR_RCT", "YBR_PARTIAL_420",
            "PALETTE COLOR", "ARGB", "CMYK", "HSV")
+#: colour PhotometricInterpretations read as RGB images (3 samples; PALETTE COLOR: 1)
+_READ_COLOUR = ("RGB", "YBR_FULL", "YBR_FULL_422", "YBR_ICT", "YBR_RCT", "YBR_PARTIAL_420",
+                "PALETTE COLOR")
 
 #: tolerated jitter of slice positions and pixel spacings, relative to the spacing (1 %)
 SPACING_TOL = 0.01
@@ -117,6 +120,9 @@ class DicomFile:
 
     @property
     def frame_bytes(self) -> int:
+        if self.photometric == "YBR_FULL_422" and self.samples == 3 and self.transfer_syntax in _NATIVE_LE:
+            # native 4:2:2: Y1 Y2 Cb Cr for each pair of pixels (2 samples per pixel)
+            return self.rows * ((self.cols + 1) // 2) * 4 * self.bits_allocated // 8
         return self.rows * self.cols * self.samples * self.bits_allocated // 8
 
     @property
@@ -964,17 +970,23 @@ def plan_series(info: SeriesInfo, cancel: CancelToken | None = None) -> SeriesPl
     Raises :class:`InputError` (naming the series and folder) for mixed image sizes,
     orientations or pixel spacings, duplicate slice positions, inconsistent slice spacing
     (beyond 1 % jitter, e.g. a missing slice), unreadable files, and
-    :class:`UnsupportedFormatError` for colour images.
+    :class:`UnsupportedFormatError` for colour encodings Intus cannot read (ARGB, CMYK,
+    HSV: retired from the standard) and series that mix colour and greyscale files.
+    Colour series (RGB, YBR_*, PALETTE COLOR) are planned as greyscale ones and read as
+    RGB images by :func:`read_series`.
     """
     label = info.label()
     files = info.files
     warnings: list[str] = list(info.warnings)
     for f in files:
-        if f.is_colour:
+        if f.is_colour and not _readable_colour(f):
             raise UnsupportedFormatError(
                 f"{label}: colour images (PhotometricInterpretation {f.photometric}, "
-                f"{f.samples} samples per pixel) are not supported; Intus reads greyscale "
-                "images", f.path)
+                f"{f.samples} samples per pixel) are not supported; Intus reads greyscale, "
+                "RGB, YBR and palette colour images", f.path)
+    if len({f.is_colour for f in files}) > 1:
+        raise UnsupportedFormatError(f"{label} mixes colour and greyscale images; load them as "
+                                     "separate series", info.source)
     for f in files:
         if f.problem:
             raise InputError(f"{label}: {f.problem}", f.path)
@@ -985,7 +997,8 @@ def plan_series(info: SeriesInfo, cancel: CancelToken | None = None) -> SeriesPl
                          info.source)
     rows, cols = sizes[0]
     total = sum(f.n_frames for f in files)
-    check_image_bytes(total * rows * cols * max(max(f.bits_allocated, 8) // 8 for f in files),
+    channels = 3 if files[0].is_colour else 1  # colour: decoded to 3 channels
+    check_image_bytes(total * rows * cols * channels * max(max(f.bits_allocated, 8) // 8 for f in files),
                       f"{total} frames of {cols}x{rows} pixels in {label}", info.source)
     cancel = cancel or CancelToken()
 
@@ -1103,6 +1116,13 @@ def plan_series(info: SeriesInfo, cancel: CancelToken | None = None) -> SeriesPl
     return SeriesPlan(refs, geometry, rows, cols, warnings, spacing_assumed=assumed)
 
 
+def _readable_colour(f: DicomFile) -> bool:
+    """Whether ``f`` is a colour encoding :func:`_read_colour` decodes."""
+    if f.photometric == "PALETTE COLOR":
+        return f.samples == 1
+    return f.photometric in _READ_COLOUR and f.samples == 3
+
+
 def _slice_step_from_tags(f: DicomFile) -> float | None:
     for v in (f.spacing_between, f.thickness):
         if v is not None and v > 0:
@@ -1170,8 +1190,10 @@ def _plan_positions(info: SeriesInfo, refs: list[SliceRef], r, c, normal, row_mm
 
 
 # -- pixels -----------------------------------------------------------------------------------
-def _decode_dataset(f: DicomFile) -> tuple[NDArray, Any]:
-    """All frames of ``f`` through pydicom: ``(frames, rows, cols)`` and the dataset."""
+def _decode_dataset(f: DicomFile, colour: bool = False) -> tuple[NDArray, Any]:
+    """All frames of ``f`` through pydicom: ``(frames, rows, cols)`` and the dataset;
+    ``colour`` with 3 samples per pixel: ``(frames, rows, cols, 3)``, YBR already converted
+    to RGB by pydicom (its default ``as_rgb``)."""
     import pydicom
     from pydicom.uid import UID
 
@@ -1201,6 +1223,14 @@ def _decode_dataset(f: DicomFile) -> tuple[NDArray, Any]:
             raise UnsupportedFormatError(f"no decoder available for {name} pixel data ({msg})", f.path) from exc
         raise InputError(f"cannot decode the {name} pixel data ({type(exc).__name__}: {msg})", f.path) from exc
     arr = np.asarray(arr)
+    if colour and f.samples == 3:
+        if arr.ndim == 3:
+            arr = arr[None]
+        if arr.ndim != 4 or arr.shape[1:] != (f.rows, f.cols, 3):
+            raise UnsupportedFormatError(f"unexpected decoded colour pixel array shape {arr.shape}", f.path)
+        if arr.shape[0] != f.n_frames:
+            raise InputError(f"decoded {arr.shape[0]} frames but the header says {f.n_frames}", f.path)
+        return arr, ds
     if arr.ndim == 2:
         arr = arr[None]
     if arr.ndim != 3 or arr.shape[1:] != (f.rows, f.cols):
@@ -1275,6 +1305,53 @@ def _read_raw(info: SeriesInfo, slices: Sequence[SliceRef], rows: int, cols: int
         done += len(items)
         progress(done / n, f"reading pixels ({done}/{n})")
     return raw, lut_out
+
+
+def _to_uint8(arr: NDArray, bits: int) -> NDArray[np.uint8]:
+    """Colour samples of ``bits`` significant bits scaled to 0..255 (the top 8 bits)."""
+    if arr.dtype == np.uint8 and bits <= 8:
+        return arr
+    a = np.asarray(arr)
+    if a.dtype.kind not in "iu":
+        return np.clip(np.rint(a), 0, 255).astype(np.uint8)
+    a = np.clip(a.astype(np.int64, copy=False), 0, (1 << max(bits, 1)) - 1)
+    return (a >> max(bits - 8, 0)).astype(np.uint8) if bits > 8 else a.astype(np.uint8)
+
+
+def _read_colour(info: SeriesInfo, slices: Sequence[SliceRef], rows: int, cols: int,
+                 progress: Progress, cancel: CancelToken) -> NDArray[np.uint8]:
+    """RGB uint8 ``(n, rows, cols, 3)`` in slice order: YBR converted to RGB, PALETTE
+    COLOR expanded through its lookup tables, samples deeper than 8 bits scaled to 8."""
+    from pydicom.pixels import apply_color_lut
+
+    n = len(slices)
+    out = np.empty((n, rows, cols, 3), dtype=np.uint8)
+    by_file: dict[int, list[tuple[int, int]]] = {}
+    for k, s in enumerate(slices):
+        by_file.setdefault(s.file_index, []).append((k, s.frame))
+    done = 0
+    for fi, items in by_file.items():
+        cancel.raise_if_cancelled()
+        f = info.files[fi]
+        arr, ds = _decode_dataset(f, colour=True)
+        if f.photometric == "PALETTE COLOR":
+            try:
+                rgb = np.asarray(apply_color_lut(arr, ds))
+                desc = _values(_get(ds, "RedPaletteColorLookupTableDescriptor"))
+                bits = int(desc[2]) if len(desc) == 3 else 8
+            except Exception as exc:  # noqa: BLE001 - missing / malformed palette tables
+                raise InputError(f"the palette colour lookup table cannot be applied "
+                                 f"({type(exc).__name__}: {exc})", f.path) from exc
+            if rgb.ndim == 3:
+                rgb = rgb[None]
+            rgb = _to_uint8(rgb, 16 if rgb.dtype.itemsize > 1 and bits > 8 else 8)
+        else:
+            rgb = _to_uint8(arr, f.bits_stored or f.bits_allocated)
+        for k, fr in items:
+            out[k] = rgb[fr]
+        done += len(items)
+        progress(done / n, f"reading colour pixels ({done}/{n})")
+    return out
 
 
 def _apply_rescale(raw: NDArray, slopes: NDArray, intercepts: NDArray,
@@ -1352,6 +1429,8 @@ def read_series(info: SeriesInfo, progress: Progress | None = None,
     progress = progress or no_progress()
     cancel = cancel or CancelToken()
     plan = plan_series(info, cancel)
+    if info.files[0].is_colour:
+        return _colour_image(info, plan, progress, cancel)
     raw, lut = _read_raw(info, plan.slices, plan.rows, plan.cols, fast=fast,
                          progress=progress.sub(0.0, 0.95), cancel=cancel)
     cancel.raise_if_cancelled()
@@ -1373,9 +1452,24 @@ def read_series(info: SeriesInfo, progress: Progress | None = None,
     md["warnings"] = warnings
     if plan.spacing_assumed:
         md[SPACING_ASSUMED] = True
-    name = info.description or (f"series {info.number}" if info.number is not None else info.files[0].path.stem)
     progress(1.0, "series loaded")
-    return Image(values, plan.geometry, name=name, modality=info.modality, metadata=md)
+    return Image(values, plan.geometry, name=_series_name(info), modality=info.modality, metadata=md)
+
+
+def _series_name(info: SeriesInfo) -> str:
+    return info.description or (f"series {info.number}" if info.number is not None else info.files[0].path.stem)
+
+
+def _colour_image(info: SeriesInfo, plan: SeriesPlan, progress: Progress, cancel: CancelToken) -> Image:
+    """A colour series as an RGB :class:`Image` (``rgb=True``, ``(n, rows, cols, 3)`` uint8)."""
+    rgb = _read_colour(info, plan.slices, plan.rows, plan.cols, progress.sub(0.0, 0.95), cancel)
+    md = _image_metadata(info, info.files)
+    md["warnings"] = list(plan.warnings)
+    md["rgb"] = True
+    if plan.spacing_assumed:
+        md[SPACING_ASSUMED] = True
+    progress(1.0, "series loaded")
+    return Image(rgb, plan.geometry, name=_series_name(info), modality=info.modality, metadata=md, rgb=True)
 
 
 def read_file(path: str | Path, *, fast: bool = True) -> Image:

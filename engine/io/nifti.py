@@ -445,7 +445,13 @@ def write_image(image: Image, path: str | Path) -> None:
 
     The dtype is kept (bool -> uint8, float16 -> float32, int64 -> int32 when it fits);
     geometry in sform + qform (code 1) and, exactly, in the Intus header extension.
+    Colour (RGB) images are refused with :class:`InputError` (not written as a volume of
+    the wrong shape).
     """
+    if getattr(image, "rgb", False):
+        raise InputError(f"{image.name!r} is a colour (RGB) image: Intus cannot save it as NIfTI "
+                         "yet; keep the DICOM file it came from, or save its luminance "
+                         "(image.grayscale('luminance'))", Path(path))
     description = str((image.metadata or {}).get("description") or image.name)
     _write(image.array, image.geometry, path, {"name": image.name, "modality": image.modality},
            description=description)

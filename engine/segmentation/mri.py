@@ -53,7 +53,7 @@ from scipy import ndimage as ndi
 
 from ..errors import InputError
 from ..geometry import CanonicalView, canonical_view
-from ..image import Image
+from ..image import Image, require_grayscale
 from ..jobs import CancelToken, Job, Progress, no_progress
 from ..labels import LabelMap, LabelTable
 from .provenance import make_provenance
@@ -282,13 +282,16 @@ def n4_bias_field(vol: NDArray[np.float32], spacing_zyx: NDArray, mask: NDArray[
 
 # -- the pipeline ------------------------------------------------------------------------
 def segment_mri(image: Image, params: MriSegParams | None = None,
-                progress: Progress | None = None, cancel: CancelToken | None = None) -> LabelMap:
+                progress: Progress | None = None, cancel: CancelToken | None = None, *,
+                channel: str | None = None) -> LabelMap:
     """Tissue label map (BT, LT, SAT, IMVAT; 0 = E) of a T1-weighted volume, on its grid.
 
     See the module docstring for the steps; ``params`` defaults to :class:`MriSegParams`.
     Provenance records the parameters, the thresholds and class centres found, and
-    warnings (e.g. N4 unavailable).
+    warnings (e.g. N4 unavailable). A colour image needs ``channel`` (``"luminance"``,
+    ``"r"``, ``"g"``, ``"b"``; see :func:`~engine.image.require_grayscale`).
     """
+    image = require_grayscale(image, "MRI tissue segmentation", channel)
     params = params or MriSegParams()
     progress = progress or no_progress()
     cancel = cancel or CancelToken()

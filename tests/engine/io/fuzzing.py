@@ -598,7 +598,8 @@ def check_valid(obj: Any) -> None:
         items = [obj]
     for it in items:
         if isinstance(it, (Image, LabelMap)):
-            assert np.asarray(it.array).ndim == 3, f"array of {np.shape(it.array)}"
+            rgb = isinstance(it, Image) and it.rgb  # colour: (nk, nj, ni, 3) uint8
+            assert np.asarray(it.array).ndim == (4 if rgb else 3), f"array of {np.shape(it.array)}"
             assert np.all(np.isfinite(it.geometry.affine)), "non-finite geometry"
             assert np.all(it.geometry.spacing > 0), "non-positive spacing"
         elif isinstance(it, Mesh):

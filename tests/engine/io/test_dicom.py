@@ -459,13 +459,14 @@ def test_non_dicom_and_empty_inputs_raise(tmp_path):
         dicom.scan(tmp_path / "missing")
 
 
-def test_colour_images_are_unsupported(tmp_path):
+def test_retired_colour_encodings_are_unsupported(tmp_path):
+    # RGB / YBR / palette colour open as RGB images (test_dicom_colour.py); CMYK is retired
     path = write_series(Image(_ramp((1, 4, 4), lo=0, hi=200)), tmp_path)[0]
     ds = pydicom.dcmread(path)
-    ds.SamplesPerPixel, ds.PhotometricInterpretation, ds.PlanarConfiguration = 3, "RGB", 0
+    ds.SamplesPerPixel, ds.PhotometricInterpretation, ds.PlanarConfiguration = 4, "CMYK", 0
     ds.BitsAllocated = ds.BitsStored = 8
     ds.HighBit, ds.PixelRepresentation = 7, 0
-    ds.PixelData = np.zeros((4, 4, 3), np.uint8).tobytes()
+    ds.PixelData = np.zeros((4, 4, 4), np.uint8).tobytes()
     ds.save_as(path)
     with pytest.raises(UnsupportedFormatError, match="colour"):
         dicom.load(dicom.scan(path))

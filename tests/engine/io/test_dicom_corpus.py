@@ -110,6 +110,9 @@ def test_corpus_file_decodes_like_pydicom_or_fails_cleanly(path: Path):
         assert np.allclose(got, expected, rtol=1e-6) or np.allclose(got, expected[::-1], rtol=1e-6)
         return
     assert isinstance(loaded, Image)
+    if loaded.rgb:  # colour: compared with pydicom's RGB in test_dicom_colour.py
+        assert loaded.array.dtype == np.uint8 and loaded.array.shape[-1] == 3
+        return
     order = dicom.plan_series(series[0]).order
     assert len(series) == 1 and all(fi == 0 for fi, _ in order)
     expected = expected[[fr for _, fr in order]]
