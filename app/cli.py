@@ -16,6 +16,8 @@ from typing import Any, Callable, Sequence
 
 EXIT_USAGE_OR_INPUT = 2
 EXIT_INTERNAL = 3
+SPACING_HELP = ("pixel spacing in mm of a PNG/TIFF image, or of a DICOM image / DXA scan whose "
+                "file has no PixelSpacing (fits and measurements refuse such files without it)")
 
 
 def _emit(args: argparse.Namespace, obj: dict[str, Any], text: Callable[[dict[str, Any]], str]) -> None:
@@ -38,18 +40,28 @@ def _progress(args: argparse.Namespace, title: str):
     return None if getattr(args, "quiet", False) else TextProgressBar(title)
 
 
+def _spacing(args: argparse.Namespace) -> tuple[float, float] | None:
+    """``--spacing ROW_MM COL_MM`` as a tuple, ``None`` when not given."""
+    return tuple(args.spacing) if getattr(args, "spacing", None) else None  # type: ignore[return-value]
+
+
 # -- verbs --------------------------------------------------------------------------------
 def cmd_gui(args: argparse.Namespace) -> int:
-    from intus.app.main import run_gui
+    from intus.app.main import run_gui, smoke_gui
 
+    if getattr(args, "smoke_test", False):
+        if not args.path:
+            from intus.engine.errors import InputError
+
+            raise InputError("--smoke-test needs a PATH to open")
+        return smoke_gui(args.path)
     return run_gui(args.path)
 
 
 def cmd_info(args: argparse.Namespace) -> int:
     from intus.engine.io import info
 
-    spacing = tuple(args.spacing) if args.spacing else None
-    out = info(args.path, series_uid=args.series, spacing=spacing)
+    out = info(args.path, series_uid=args.series, spacing=_spacing(args))
     _emit(args, out, _info_text)
     return 0
 
@@ -62,6 +74,9 @@ def _info_text(d: dict[str, Any]) -> str:
             lines.append(f"  {key}: {d[key]}")
     if "direction" in d:
         lines.append(f"  direction: {d['direction']}")
+    if d.get("spacing_assumed"):
+        lines.append("  spacing ASSUMED: the file has no PixelSpacing, 1 mm pixels were guessed; "
+                     "give --spacing ROW_MM COL_MM to fit or measure")
     for s in d.get("series", []):
         lines.append(f"  series {s.get('number')}: {s.get('description') or '(no description)'} "
                      f"[{s.get('modality')}] {s.get('files')} files  uid={s.get('uid')}")
@@ -99,9 +114,14 @@ def cmd_demo(args: argparse.Namespace) -> int:
 
 def cmd_fit(args: argparse.Namespace) -> int:
     from intus.engine.fitting.run import fit_input
+    from intus.engine.io import open_path
+    from intus.engine.io.spacing import require_stated_spacing
     from intus.engine.jobs import CancelToken, Progress
 
-    result = fit_input(args.path, kind=args.kind, progress=Progress(_progress(args, "fit")), cancel=CancelToken())
+    study = open_path(args.path, spacing=_spacing(args))
+    if args.kind != "mesh":
+        require_stated_spacing(study, "fit the body model")
+    result = fit_input(study, kind=args.kind, progress=Progress(_progress(args, "fit")), cancel=CancelToken())
     result.save(Path(args.out))
     out = {"out": str(args.out), **result.metrics}
     _emit(args, out, lambda d: "\n".join([f"{d['kind']} fit written to {d['out']}"]
@@ -111,18 +131,25 @@ def cmd_fit(args: argparse.Namespace) -> int:
 
 def cmd_predict(args: argparse.Namespace) -> int:
     from intus.engine.errors import InputError
-    from intus.engine.predictors import discover, export_prediction
+    from intus.engine.predictors import discover, input_specs, predict_to_folder
 
     registry = discover()
     predictor = registry.get(args.name)
-    inputs: dict[str, Any] = {kind: args.input for kind in predictor.inputs}
-    if args.skel_model is not None:
-        if args.name != "skel":
-            raise InputError(f"--skel-model is an option of the skel predictor, not of {args.name!r}")
-        inputs["skel_model"] = str(args.skel_model)
-    job = registry.job(args.name, inputs)
-    result = job.run(_progress(args, args.name))
-    written = export_prediction(predictor, result, Path(args.out))
+    inputs: dict[str, Any] = {spec.key: args.input for spec in input_specs(predictor)}
+    settings: dict[str, Any] = {}
+    for item in args.setting or []:
+        key, eq, value = item.partition("=")
+        if not eq or not key:
+            raise InputError(f"--setting takes KEY=VALUE, not {item!r}")
+        settings[key.strip()] = value
+    if args.skel_model is not None:  # shorthand of --setting model_file=PKL
+        settings["model_file"] = str(args.skel_model)
+    if args.model is not None:  # a trained model (intus train NAME): the predictor's "model" setting
+        settings["model"] = str(args.model)
+    if args.skeleton is not None:  # shorthand of --setting skeleton=learned|rules
+        settings["skeleton"] = args.skeleton
+    result, written = predict_to_folder(args.name, inputs, Path(args.out), _progress(args, args.name),
+                                        registry, settings)
     out = {"out": str(args.out), "predictor": args.name, "files": written,
            "metrics": result.get("metrics", {})}
     _emit(args, out, lambda d: f"{d['predictor']} prediction written to {d['out']}")
@@ -146,8 +173,9 @@ def cmd_phantom(args: argparse.Namespace) -> int:
 
 def cmd_segment(args: argparse.Namespace) -> int:
     from intus.engine.errors import InputError
-    from intus.engine.io import open_path
+    from intus.engine.io import kind_of, open_path
     from intus.engine.io.labels import write_labels_any
+    from intus.engine.io.spacing import require_stated_spacing
     from intus.engine.jobs import CancelToken, Progress
     from intus.engine.segmentation import METHODS, default_method, segment
     from intus.engine.stats import label_stats, to_dicts
@@ -161,12 +189,19 @@ def cmd_segment(args: argparse.Namespace) -> int:
             params[key] = json.loads(value)
         except ValueError:
             params[key] = value
-    study = open_path(args.path)
+    # a DICOM-SEG references the source DICOM images: the DICOM folder / file, or a study
+    # folder holding the series (e.g. a phantom's mri_dicom/, dxa_dicom/)
+    source = Path(args.path) if kind_of(args.path) in ("dicom", "study") else None
+    if str(args.out).lower().endswith(".dcm") and source is None:
+        raise InputError("a DICOM-SEG (.dcm) references its source DICOM images, and this input is "
+                         "not DICOM: write .nii.gz, .nrrd or .seg.nrrd instead", args.path)
+    study = open_path(args.path, spacing=_spacing(args))
+    require_stated_spacing(study, "segment and measure areas and volumes")
     method = args.method or default_method(study)
     if method not in METHODS:
         raise InputError(f"unknown method {method!r} (known: {', '.join(sorted(METHODS))})")
     labels = segment(study, method, Progress(_progress(args, method)), CancelToken(), **params)
-    out = write_labels_any(labels, args.out)
+    out = write_labels_any(labels, args.out, source, deidentify=args.deidentify)
     candidates = study.images + ([study.dxa.soft] if study.dxa is not None else [])
     image = next((im for im in candidates if im.shape == labels.shape), None)
     rows = to_dicts(label_stats(labels, image, total=True))
@@ -178,10 +213,66 @@ def cmd_segment(args: argparse.Namespace) -> int:
 
 def _segment_text(d: dict[str, Any]) -> str:
     lines = [f"labels written to {d['out']} ({d['method']})"]
+    covers = (d.get("provenance") or {}).get("bt_covers")
+    if covers:
+        lines.append(f"  BT covers: {covers}")
     for r in d["labels"]:
         size = f"{r['volume_ml']:.1f} ml" if r.get("volume_ml") is not None else f"{r['area_cm2']:.1f} cm2"
         lines.append(f"  {r['name']:<10} {r['voxels']:>10} voxels  {size}")
     return "\n".join(lines)
+
+
+def cmd_batch(args: argparse.Namespace) -> int:
+    from intus.engine.batch import discover_subjects, parse_params, run_batch
+
+    subjects = discover_subjects(args.inputs)
+    res = run_batch(subjects, args.steps, Path(args.out), params=parse_params(args.param), workers=args.workers,
+                    scheduler=args.scheduler, resume=args.resume, log_stream=None if args.quiet else sys.stderr)
+    _emit(args, res.summary, lambda d: f"{d['done']} of {d['subjects']} subjects done, {d['failed']} failed; "
+                                       f"results in {d['table_csv']} and {d['table_parquet']}")
+    return 0 if res.failed == 0 else 1
+
+
+def cmd_train(args: argparse.Namespace) -> int:
+    from intus.engine.batch.run import parse_key_values
+    from intus.engine.jobs import CancelToken, Progress
+    from intus.engine.training import run_training
+
+    options = parse_key_values(args.option, "--option")
+    res = run_training(args.name, out=args.out, data=args.data, seed=args.seed, threads=args.threads,
+                       progress=Progress(_progress(args, f"train {args.name}")), cancel=CancelToken(),
+                       options=options, command=_train_command(args))
+    out = {"name": res.name, "out": str(res.out), "card": str(res.card), "files": res.files,
+           "seconds": res.seconds, "metrics": res.metrics}
+    _emit(args, out, lambda d: f"{d['name']} trained into {d['out']} (model card {d['card']})")
+    return 0
+
+
+def cmd_report(args: argparse.Namespace) -> int:
+    from intus.engine.jobs import CancelToken, Progress
+    from intus.engine.report import export_report
+
+    html = True if args.html == "" else (args.html or False)  # --html alone: beside the PDF
+    written = export_report(args.study, Path(args.out), html=html,
+                            identify=args.identify, predictions=args.skeleton or [],
+                            progress=Progress(_progress(args, "report")), cancel=CancelToken())
+    out = {"identified": bool(args.identify), **{k: str(v) for k, v in written.items()}}
+    _emit(args, out, lambda d: "report written to " + " and ".join(d[k] for k in ("pdf", "html") if k in d)
+          + ("" if d["identified"] else " (de-identified)"))
+    return 0
+
+
+def _train_command(args: argparse.Namespace) -> str:
+    """The ``intus train`` command line that reproduces this training (for the model card)."""
+    import shlex
+
+    parts = ["intus", "train", args.name, "--seed", str(args.seed), "--threads", str(args.threads)]
+    for flag, value in (("--data", args.data), ("--out", args.out)):
+        if value is not None:
+            parts += [flag, str(value)]
+    for o in args.option or []:
+        parts += ["--option", o]
+    return shlex.join(parts)
 
 
 # -- entry point --------------------------------------------------------------------------
@@ -194,13 +285,15 @@ def build_parser() -> argparse.ArgumentParser:
 
     g = sub.add_parser("gui", help="open the workbench")
     g.add_argument("path", nargs="?", help="study folder, DICOM folder, NIfTI or DXA file to open")
+    g.add_argument("--smoke-test", action="store_true", help="open PATH, wait until it is shown, quit "
+                   "(exit 0 when it opened; checks an installed or packaged Intus)")
     g.set_defaults(func=cmd_gui)
 
     i = sub.add_parser("info", help="describe an image, a DICOM folder, a DXA scan or a study")
     i.add_argument("path")
     i.add_argument("--series", metavar="UID", help="series to describe in a folder with several")
     i.add_argument("--spacing", type=float, nargs=2, metavar=("ROW_MM", "COL_MM"),
-                   help="pixel spacing of a PNG/TIFF image")
+                   help=SPACING_HELP)
     i.add_argument("--json", action="store_true", help="print one JSON object")
     i.set_defaults(func=cmd_info)
 
@@ -217,6 +310,7 @@ def build_parser() -> argparse.ArgumentParser:
     ft.add_argument("path", help="study, DXA, MRI (DICOM / NIfTI) or mesh (PLY / OBJ / STL)")
     ft.add_argument("--out", required=True, help="folder for the fit (parameters, mesh, metrics)")
     ft.add_argument("--kind", choices=("dxa", "mri", "mesh"), help="which fit (default: by input)")
+    ft.add_argument("--spacing", type=float, nargs=2, metavar=("ROW_MM", "COL_MM"), help=SPACING_HELP)
     ft.add_argument("--json", action="store_true")
     ft.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     ft.set_defaults(func=cmd_fit)
@@ -225,8 +319,14 @@ def build_parser() -> argparse.ArgumentParser:
     pr.add_argument("name", help="predictor name (see the Predictors menu; e.g. skel)")
     pr.add_argument("input", help="its input, e.g. a fit folder written by 'intus fit'")
     pr.add_argument("--out", required=True, help="folder for the prediction's files")
-    pr.add_argument("--skel-model", metavar="PKL", help="skel: run your published SKEL model "
-                    "(skel_male.pkl / skel_female.pkl; needs intus[skel-published]) instead of Intus's skeleton")
+    pr.add_argument("--setting", action="append", metavar="KEY=VALUE",
+                    help="a setting the predictor declares (repeatable), e.g. model_file=skel_male.pkl")
+    pr.add_argument("--skel-model", metavar="PKL", help="the same as --setting model_file=PKL: for skel, run your "
+                    "published SKEL model (skel_male.pkl / skel_female.pkl; needs intus[skel-published])")
+    pr.add_argument("--model", metavar="PATH", help="the same as --setting model=PATH: a trained model "
+                    "(e.g. written by 'intus train NAME') for a predictor that declares a 'model' setting")
+    pr.add_argument("--skeleton", choices=("learned", "rules"), help="the same as --setting skeleton=...: for "
+                    "skel, the skeleton learned from ANSUR II (default) or the rule-based placement")
     pr.add_argument("--json", action="store_true")
     pr.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     pr.set_defaults(func=cmd_predict)
@@ -246,9 +346,57 @@ def build_parser() -> argparse.ArgumentParser:
     sg.add_argument("--method", help="dxa-osso, mri-classic or nnunet (default: by input kind)")
     sg.add_argument("--param", action="append", metavar="KEY=VALUE",
                     help="method parameter, e.g. --param bone_percent=18 (repeatable)")
+    sg.add_argument("--spacing", type=float, nargs=2, metavar=("ROW_MM", "COL_MM"), help=SPACING_HELP)
+    sg.add_argument("--deidentify", action="store_true",
+                    help="DICOM-SEG: replace the patient name, ID and accession number copied from the "
+                         "source by pseudonyms (the same within a run, or across runs that set "
+                         "INTUS_DEIDENTIFY_SALT) and drop the birth date")
     sg.add_argument("--json", action="store_true")
     sg.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     sg.set_defaults(func=cmd_segment)
+
+    bt = sub.add_parser("batch", help="run steps (segment, fit, predict:NAME) over a cohort on Dask")
+    bt.add_argument("inputs", nargs="+", metavar="INPUTS", help="a folder of subjects (studies, DICOM folders, "
+                    "DXA pairs, NIfTI, meshes), one subject, or a CSV manifest (subject, path, sex, height_m, "
+                    "weight_kg)")
+    bt.add_argument("--steps", required=True, help="comma-separated: segment, fit, predict:NAME (e.g. predict:skel)")
+    bt.add_argument("--out", required=True, help="folder for OUT/SUBJECT/STEP/... and results.csv / .parquet")
+    bt.add_argument("--scheduler", metavar="tcp://HOST:8786", help="an existing Dask cluster's scheduler "
+                    "(default: a local cluster)")
+    bt.add_argument("--workers", type=int, metavar="N", help="local worker processes (default: one per core; "
+                    "0: run in this process, one subject after another)")
+    bt.add_argument("--resume", action="store_true", help="skip the steps that are complete and valid")
+    bt.add_argument("--param", action="append", metavar="STEP.KEY=VALUE",
+                    help="a step's setting, e.g. fit.stage2_iterations=60 or segment.method=dxa-osso (repeatable)")
+    bt.add_argument("--json", action="store_true")
+    bt.add_argument("-q", "--quiet", action="store_true", help="no progress on stderr")
+    bt.set_defaults(func=cmd_batch)
+
+    tr = sub.add_parser("train", help="train a model (e.g. skeleton) and write it with its model card")
+    tr.add_argument("name", help="trainer name (e.g. skeleton)")
+    tr.add_argument("--data", metavar="PATH", help="training data (default: the trainer's own)")
+    tr.add_argument("--out", metavar="DIR", help="folder for the weights and the model card "
+                    "(default: the trainer's own)")
+    tr.add_argument("--seed", type=int, default=0)
+    tr.add_argument("--threads", type=int, default=1, help="torch threads (results are deterministic per count)")
+    tr.add_argument("--option", action="append", metavar="KEY=VALUE",
+                    help="a trainer option, e.g. subjects=60 (repeatable)")
+    tr.add_argument("--json", action="store_true")
+    tr.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
+    tr.set_defaults(func=cmd_train)
+
+    rp = sub.add_parser("report", help="write a study's report (PDF, optionally HTML): numbers, figures, provenance")
+    rp.add_argument("study", help="study folder (or any file or folder Intus opens)")
+    rp.add_argument("--out", required=True, metavar="PDF", help="the PDF to write")
+    rp.add_argument("--html", nargs="?", const="", default=None, metavar="HTML",
+                    help="also write HTML (default: beside the PDF, .html)")
+    rp.add_argument("--identify", action="store_true",
+                    help="include the name, patient ID and birth date from the source DICOM (default: de-identified)")
+    rp.add_argument("--skeleton", action="append", metavar="DIR",
+                    help="a skeleton prediction folder (intus predict skel ... --out DIR) to report (repeatable)")
+    rp.add_argument("--json", action="store_true")
+    rp.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
+    rp.set_defaults(func=cmd_report)
     return p
 
 
@@ -281,6 +429,14 @@ def main(argv: Sequence[str] | None = None) -> int:
         if args.verbose:
             traceback.print_exc()
         return EXIT_INTERNAL
+    except BaseException as e:  # a Rust decoder's PanicException derives from BaseException
+        if type(e).__name__ != "PanicException":
+            raise  # SystemExit, GeneratorExit...
+        sys.stderr.write(f"intus {args.verb}: error: a decoder failed on the input file "
+                         f"(corrupt data): {str(e).splitlines()[0] if str(e) else type(e).__name__}\n")
+        if args.verbose:
+            traceback.print_exc()
+        return EXIT_USAGE_OR_INPUT
 
 
 if __name__ == "__main__":

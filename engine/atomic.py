@@ -130,3 +130,15 @@ def remove_partial_dirs(folder: str | Path, name: str | None = None) -> list[Pat
                 shutil.rmtree(p, ignore_errors=True)
                 gone.append(p)
     return gone
+
+
+def sha256_file(path: str | Path) -> str:
+    """Hex SHA-256 of a file's bytes, read in 1 MiB chunks (checks that what was written is
+    still there unchanged: batch step records, model cards)."""
+    import hashlib
+
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for chunk in iter(lambda: fh.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()

@@ -191,3 +191,13 @@ def _human_skel_standin(path: Path) -> Path:
     mod = sys.modules[spec.name] = importlib.util.module_from_spec(spec)  # its dataclasses look it up
     spec.loader.exec_module(mod)
     return mod.build_standin(anny_model(), path).path
+
+
+def test_segment_text_says_which_bones_bt_covers():
+    from intus.app.cli import _segment_text
+    from intus.engine.segmentation.mri import BT_BONES
+
+    text = _segment_text({"out": "t.nii.gz", "method": "mri-classic", "labels": [],
+                          "provenance": {"bt_covers": BT_BONES}})
+    assert "BT covers: long bones (femur" in text and "hip bones" in text
+    assert "BT covers" not in _segment_text({"out": "m.nrrd", "method": "dxa-osso", "labels": [], "provenance": {}})
