@@ -15,11 +15,13 @@ Steps, always run in this order whatever order they are given in:
   the subject's input (``dxa`` / ``mri`` / ``mesh`` / ``image``), with the step's
   ``--param predict:NAME.KEY=VALUE`` as the predictor's settings; the table gets its numeric
   metrics and, when it gives joint centres, bone lengths between them (mm);
-* ``report``: accepted, but not available yet (no report generator exists).
+* ``report``: the subject's report (:func:`engine.report.export_report`, de-identified) with
+  what the earlier steps of the run made: the segmentation, the fit and the predictions;
+  writes ``report.pdf`` and ``report.html``; the table gets the number of sections.
 
 A step that names a predictor not installed (``predict:osso``, ``predict:hit`` until they
-exist) or ``report`` stops the run before anything starts, with a
-:class:`~engine.errors.ModelError` saying it is not available.
+exist) stops the run before anything starts, with a :class:`~engine.errors.ModelError`
+saying it is not available.
 
 Each step of a subject writes ``OUT/SUBJECT/FOLDER/`` (``segment``, ``fit``,
 ``predict_NAME``) atomically (:func:`engine.atomic.atomic_dir`), its record ``step.json``
@@ -122,9 +124,6 @@ def check_steps(steps: Sequence[Step]) -> None:
     """Fail before anything runs when a step cannot run in this installation."""
     names = [s.name for s in steps]
     for s in steps:
-        if s.kind == "report":
-            raise ModelError("step 'report' is not available in this version of Intus (no report "
-                             "generator exists yet); leave it out of --steps")
         if s.kind == "predict":
             reg, known = _available_predictors()
             if s.predictor not in reg.predictors:
@@ -319,8 +318,24 @@ def _run_predict(subject: Subject, step: Step, sdir: Path, tmp: Path, params: di
     return metrics
 
 
-def _run_report(*_: Any) -> dict[str, Any]:
-    raise ModelError("step 'report' is not available in this version of Intus")
+def _run_report(subject: Subject, step: Step, sdir: Path, tmp: Path, params: dict[str, Any],
+                steps: Sequence[Step]) -> dict[str, Any]:
+    from ..fitting.store import load_result
+    from ..io.labels import read_labels_any
+    from ..report import export_report
+
+    study = load_subject(subject)
+    seg = next((s for s in steps if s.kind == "segment"), None)
+    if seg is not None:
+        study.labels.append(read_labels_any(sdir / seg.folder / "labels.nii.gz"))
+    fit = next((s for s in steps if s.kind == "fit"), None)
+    if fit is not None:
+        study.fits.append(load_result(sdir / fit.folder))
+    predictions = [sdir / s.folder for s in steps
+                   if s.kind == "predict" and (sdir / s.folder / "joints.json").is_file()]  # skeletons
+    written = export_report(study, tmp / "report.pdf", html=True, predictions=predictions,
+                            identify=bool(params.get("identify", False)))
+    return {"report_pdf_bytes": float(Path(written["pdf"]).stat().st_size)}
 
 
 _RUNNERS = {"segment": _run_segment, "fit": _run_fit, "predict": _run_predict, "report": _run_report}

@@ -244,9 +244,28 @@ def test_resume_finishes_only_what_an_interrupted_run_left_missing(cohort, seria
     assert strip(list(rows.values())) == strip(serial.rows)  # the same table, but for the step statuses
 
 
+def test_a_report_step_after_a_finished_run_adds_only_the_reports(cohort, serial, tmp_path):
+    """--resume with ``report`` added: the earlier steps are reused as they are, and each
+    subject gets a de-identified PDF + HTML report holding its fit and skeleton."""
+    from pypdf import PdfReader
+
+    out = tmp_path / "out"
+    shutil.copytree(serial.out, out)
+    ids = [c[0] for c in COHORT[:2]]
+    manifest = [s for s in read_manifest(cohort / "cohort.csv") if s.id in ids]
+    res = run_batch(manifest, STEPS + ",report", out, params=parse_params(PARAMS), workers=0, resume=True)
+    assert (res.done, res.failed, res.run_steps, res.resumed_steps) == (2, 0, 2, 6)
+    rows = {r["subject"]: r for r in res.rows}
+    for sid in ids:
+        assert rows[sid]["report_status"] == "done" and rows[sid]["report_report_pdf_bytes"] > 10_000
+        text = "".join(page.extract_text() for page in PdfReader(out / sid / "report" / "report.pdf").pages)
+        assert "research use only" in text.lower() and "Skeleton" in text and "IoU" in text
+        assert (out / sid / "report" / "report.html").is_file()
+    assert _digests(out, ids) == _digests(serial.out, ids)  # earlier steps untouched
+
+
 def test_steps_that_do_not_exist_yet_fail_before_anything_runs(cohort, tmp_path):
-    for steps, what in (("segment,fit,predict:osso", "predict:osso"), ("fit,predict:hit", "predict:hit"),
-                        ("segment,report", "report")):
+    for steps, what in (("segment,fit,predict:osso", "predict:osso"), ("fit,predict:hit", "predict:hit")):
         with pytest.raises(ModelError, match="not available") as e:
             run_batch(read_manifest(cohort / "cohort.csv"), steps, tmp_path / "x", workers=0)
         assert what in str(e.value)
