@@ -234,6 +234,17 @@ def load_subject(subject: Subject) -> Any:
     return st
 
 
+def _study_with_segmentation(subject: Subject, sdir: Path, steps: Sequence[Step]) -> Any:
+    """The subject's study with the run's ``segment`` output (when the run has one) added."""
+    from ..io.labels import read_labels_any
+
+    study = load_subject(subject)
+    seg = next((s for s in steps if s.kind == "segment"), None)
+    if seg is not None:
+        study.labels.append(read_labels_any(sdir / seg.folder / "labels.nii.gz"))
+    return study
+
+
 def _run_segment(subject: Subject, step: Step, sdir: Path, tmp: Path, params: dict[str, Any],
                  steps: Sequence[Step]) -> dict[str, Any]:
     from ..io.labels import write_labels_any
@@ -266,12 +277,8 @@ def _run_fit(subject: Subject, step: Step, sdir: Path, tmp: Path, params: dict[s
              steps: Sequence[Step]) -> dict[str, Any]:
     from ..body.measure import stature_mm, volume_mm3
     from ..fitting.run import fit_input, input_kind, known_weights
-    from ..io.labels import read_labels_any
 
-    study = load_subject(subject)
-    seg = next((s for s in steps if s.kind == "segment"), None)
-    if seg is not None:
-        study.labels.append(read_labels_any(sdir / seg.folder / "labels.nii.gz"))
+    study = _study_with_segmentation(subject, sdir, steps)
     params = dict(params)
     kind = params.pop("kind", None) or input_kind(study)
     if kind != "mesh":
@@ -321,13 +328,9 @@ def _run_predict(subject: Subject, step: Step, sdir: Path, tmp: Path, params: di
 def _run_report(subject: Subject, step: Step, sdir: Path, tmp: Path, params: dict[str, Any],
                 steps: Sequence[Step]) -> dict[str, Any]:
     from ..fitting.store import load_result
-    from ..io.labels import read_labels_any
     from ..report import export_report
 
-    study = load_subject(subject)
-    seg = next((s for s in steps if s.kind == "segment"), None)
-    if seg is not None:
-        study.labels.append(read_labels_any(sdir / seg.folder / "labels.nii.gz"))
+    study = _study_with_segmentation(subject, sdir, steps)
     fit = next((s for s in steps if s.kind == "fit"), None)
     if fit is not None:
         study.fits.append(load_result(sdir / fit.folder))
