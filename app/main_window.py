@@ -64,7 +64,9 @@ def format_lps(xyz) -> str:
     return f"L {x:.1f}  P {y:.1f}  S {z:.1f}"
 
 
-def format_value(v: float | int) -> str:
+def format_value(v: float | int | tuple) -> str:
+    if isinstance(v, tuple):  # an RGB image
+        return "R,G,B " + ",".join(str(int(x)) for x in v)
     if isinstance(v, int) or float(v).is_integer():
         return str(int(v))
     return f"{v:.5g}"
@@ -131,16 +133,15 @@ class MainWindow(QMainWindow):
         self.layer_panel.raise_()
         self.editor.state_changed.connect(self._on_editor_state)
         self.editor.edited.connect(lambda _s, _b: self.stats_panel.schedule())
+        self.editor.edited.connect(lambda _s, _b: self.doc.mark_modified())  # a stroke, undo or redo
         self.layer_panel.current_changed.connect(self.editor.follow_current_layer)
         self.layer_panel.current_changed.connect(lambda _l: self.stats_panel.schedule())
         self.act_open_labels = QAction("Open &label map…", self)
         self.act_open_labels.setToolTip("Open a label map into the current study (laid onto the image grid)")
         self.act_open_labels.triggered.connect(lambda _c=False: self._guarded(self.editor.files.open_labelmap))
-        self.act_save_labels = QAction("&Save label map", self)
-        self.act_save_labels.setShortcut(QKeySequence.Save)
+        self.act_save_labels = QAction("&Save label map", self)  # Ctrl+S saves the study
         self.act_save_labels.triggered.connect(lambda _c=False: self._guarded(self.editor.files.save))
         self.act_save_labels_as = QAction("Save label map &as…", self)
-        self.act_save_labels_as.setShortcut(QKeySequence("Ctrl+Shift+S"))
         self.act_save_labels_as.triggered.connect(lambda _c=False: self._guarded(self.editor.files.save_as))
         self.act_deidentify_seg = QAction("De-identify DICOM-SEG", self)  # read by editor.files.save_to
         self.act_deidentify_seg.setCheckable(True)
@@ -162,7 +163,12 @@ class MainWindow(QMainWindow):
         self.stats_panel.schedule()
 
     def _update_title(self) -> None:
-        self.setWindowTitle(self._title_base + (" *" if self.editor.modified_sessions else ""))
+        self.setWindowTitle(self._title_base + (" *" if self.study_modified() else ""))
+
+    def study_modified(self) -> bool:
+        """Whether the open study holds changes not saved (any layer added, removed, renamed,
+        a fit, prediction or segmentation, an editor stroke)."""
+        return self.doc.modified or bool(self.editor.modified_sessions)
 
     def _guarded(self, fn: Callable[[], Any]) -> Any:
         """Run ``fn``; an :class:`IntusError` becomes a notification instead of a crash."""
@@ -237,6 +243,12 @@ class MainWindow(QMainWindow):
         self.act_open = act("&Open file…", self.open_file_dialog, QKeySequence.Open, "Open an image, mesh or DICOM file")
         self.act_open_folder = act("Open &folder…", self.open_folder_dialog, "Ctrl+Shift+O",
                                    "Open a study or DICOM folder")
+        self.act_save_study = act("&Save study", self.save_study, QKeySequence.Save,
+                                  "Save the study with every layer, fit and prediction (a study folder)")
+        self.act_save_study_as = act("Save study &as…", self.save_study_as, "Ctrl+Shift+S",
+                                     "Save the study into another folder")
+        self.act_export_report = act("Export &report…", lambda: self.export_report(), None,
+                                     "Write the study's report (PDF, de-identified): numbers, figures, provenance")
         self.act_demo = act("Generate &demo study…", self.generate_demo, None, "Write and open the demo study")
         self.act_quit = act("&Quit", self.close, "Ctrl+Q")
         self.act_reset = act("&Reset view", self.reset_view, "R", "Reset zoom, pan and window/level")
@@ -260,6 +272,9 @@ class MainWindow(QMainWindow):
         m.addAction(self.act_open_folder)
         self.recent_menu = m.addMenu("Open &recent")
         self.recent_menu.aboutToShow.connect(self._fill_recent_menu)
+        m.addAction(self.act_save_study)
+        m.addAction(self.act_save_study_as)
+        m.addAction(self.act_export_report)
         m.addSeparator()
         m.addAction(self.act_open_labels)
         m.addAction(self.act_save_labels)
@@ -336,6 +351,7 @@ class MainWindow(QMainWindow):
         if carried is None:
             return False
         self.doc = doc
+        doc.changed.connect(lambda d=doc: self._update_title() if d is self.doc else None)
         for v in self.slice_views:
             v.set_scene(doc.volume)
         self.dxa_view.set_scene(doc.dxa)
@@ -344,7 +360,7 @@ class MainWindow(QMainWindow):
         if hasattr(self, "fit_panel"):
             self.fit_panel.set_document(doc)
         self.predictor_door.picks.clear()  # input choices are per study
-        has_volume = not doc.volume.empty or bool(doc.layers.of_kind("mesh"))
+        has_volume = not doc.volume.empty or bool(doc.layers.meshes())
         has_dxa = not doc.dxa.empty
         self.tabs.setTabVisible(0, has_volume or not has_dxa)
         self.tabs.setTabVisible(1, has_dxa)
@@ -395,33 +411,222 @@ class MainWindow(QMainWindow):
         if path:
             self.open_path(path)
 
-    def open_path(self, path: str | Path, series_uid: str | None = None) -> JobHandle | None:
-        """Open ``path`` in a job (a DICOM folder with several series asks which one)."""
+    def open_path(self, path: str | Path, series_uid: str | None = None, how: str | None = None) -> JobHandle | None:
+        """Open ``path`` in a job (a DICOM folder with several series asks which one). With a
+        study open, ``how`` is ``"add"`` (its items join the open study) or ``"close"`` (it
+        replaces the study; unsaved changes are saved or discarded first); ``None``: ask
+        (:meth:`ask_add_or_close`). ``None`` returned: cancelled."""
         from intus.engine.study import is_study_folder
 
         p = Path(path)
+        how = self._how_to_open(p, how)
+        if how is None:
+            return None
         if series_uid is None and p.is_dir() and not is_study_folder(p):
-            return self._scan_then_open(p)
-        return self._start_load(p, series_uid)
+            return self._scan_then_open(p, how)
+        return self._start_load(p, series_uid, how=how)
 
-    def _start_load(self, p: Path, series_uid: str | None, scanned: list | None = None) -> JobHandle:
-        """Open ``p`` in a job; ``scanned``: its DICOM series when already scanned."""
-        def fn(progress, cancel):
+    def _how_to_open(self, p: Path, how: str | None) -> str | None:
+        """``"new"`` (nothing open, or the open study may go), ``"discard"`` (it goes, its
+        unsaved changes dropped once the new one is loaded), ``"add"``, or ``None``."""
+        if self.doc.study.is_empty and not len(self.doc.layers):
+            return "new"
+        how = how or self.ask_add_or_close(p)
+        if how == "add":
+            return "add"
+        if how != "close":
+            return None
+        return self.resolve_unsaved_study()
+
+    def resolve_unsaved_study(self) -> str | None:
+        """Before the open study goes: ``"new"`` (nothing unsaved, or saved now), ``"discard"``
+        (the user drops the changes) or ``None`` (cancelled, or the save failed)."""
+        self.editor.finish_stroke()
+        if not self.study_modified():
+            return "new"
+        choice = self.ask_save_study()
+        if choice == "save":
+            return "new" if self.save_study(wait=True) is not None else None
+        return "discard" if choice == "discard" else None
+
+    def _start_load(self, p: Path, series_uid: str | None, scanned: list | None = None,
+                    how: str = "new") -> JobHandle:
+        """Open ``p`` in a job; ``scanned``: its DICOM series when already scanned; ``how``:
+        see :meth:`_how_to_open`."""
+        def read(progress, cancel):
             from intus.engine.io import open_path
 
-            st = open_path(p, series_uid=series_uid, progress=progress.sub(0.0, 0.8), cancel=cancel, scanned=scanned)
+            st = open_path(p, series_uid=series_uid, progress=progress, cancel=cancel, scanned=scanned)
             if st.is_empty:
                 raise InputError("nothing to show: no image, DXA scan or mesh found", p)
-            return build_document(st, progress.sub(0.8, 1.0), cancel)
+            return st
+
+        if how == "add":
+            return self._add_study_job(p, read)
+
+        def fn(progress, cancel):
+            return build_document(read(progress.sub(0.0, 0.8), cancel), progress.sub(0.8, 1.0), cancel)
 
         def done(doc: Document) -> None:
             doc.source_path = p
             self._add_recent(p)
+            if how == "discard":
+                self.discard_unsaved()
             self.set_document(doc)
 
         return self.run_job(Job(f"open {p.name}", fn), done, f"Cannot open {p.name}")
 
-    def _scan_then_open(self, p: Path) -> JobHandle:
+    def _add_study_job(self, p: Path, read: Callable[[Any, Any], Any]) -> JobHandle:
+        """Read ``p`` and add its items (images, label maps, meshes, a DXA scan when the open
+        study has none, fits, predictions) to the open study as layers (one job)."""
+        from .model.document import study_layers
+
+        def produce(progress, cancel):
+            st = read(progress.sub(0.0, 0.8), cancel)
+            return st, study_layers(st, progress.sub(0.8, 1.0), cancel)
+
+        def added(st, layers) -> None:
+            doc = self.doc.study
+            if doc.dxa is None and st.dxa is not None:
+                doc.dxa = st.dxa
+            doc.fits += [f for f in st.fits if f not in doc.fits]
+            self._add_recent(p)
+            log.info("added %s to %s: %d layer(s)", p.name, doc.name, len(layers))
+
+        return self.run_layer_job(f"add {p.name}", produce, f"Cannot add {p.name}", on_added=added)
+
+    def discard_unsaved(self) -> None:
+        """Drop the open study's unsaved changes: its label maps' recovery files go, nothing
+        counts as unsaved any more."""
+        from intus.engine.editing import discard
+
+        for s in self.editor.modified_sessions:
+            if s.autosaver is not None:
+                s.autosaver.discard()
+            if s.recovered_from is not None:
+                discard(s.recovered_from)
+                s.recovered_from = None
+            s.editor.mark_saved()
+        self.editor.notify_changed()
+        self.doc.mark_saved(self.doc.revision)
+
+    # -- saving the study -------------------------------------------------------------------------
+    def study_folder(self) -> Path | None:
+        """The study folder the open study was opened from or saved to (``None``: never saved
+        as a study)."""
+        from intus.engine.study import is_study_folder
+
+        root = self.doc.study.root
+        return Path(root) if root is not None and is_study_folder(root) else None
+
+    def save_study(self, folder: str | Path | None = None, *, wait: bool = False) -> Any:
+        """Save the open study (every layer's item, label maps as edited, fits, predictions with
+        their settings and provenance: :meth:`Document.snapshot`, :meth:`Study.save`) into
+        ``folder``, default its own study folder (Save As when it has none). ``wait``: at once,
+        returning the manifest path (``None`` after an error or a cancelled dialog); else a job
+        (its handle). The study counts as saved as it was when the save started."""
+        target = Path(folder) if folder is not None else self.study_folder()
+        if target is None:
+            return self.save_study_as(wait=wait)
+        doc = self.doc
+        old_root = doc.study.root
+        snap = doc.snapshot()
+        if snap.is_empty:
+            self.report_error("Cannot save the study", InputError("the study is empty: nothing to save"))
+            return None
+        if old_root is not None and Path(old_root).resolve() != target.resolve():
+            snap.files = {k: (str(Path(old_root) / v) if isinstance(v, str) and not Path(v).is_absolute() else v)
+                          for k, v in snap.files.items()}  # references to files beside the old study
+        rev = doc.revision
+        revs = {s: s.editor.revision for s in self.editor.sessions.values()}
+
+        def fn(progress, cancel):
+            progress(0.0, f"saving {snap.name}")
+            return snap.save(target)
+
+        def done(manifest) -> Path:
+            st = doc.study
+            st.root, st.files = target, snap.files
+            if doc is self.doc:
+                from intus.engine.editing import discard
+
+                for s, r in revs.items():
+                    s.editor.mark_saved(r)
+                    if not s.modified and s.recovered_from is not None:  # restored edits, now saved
+                        discard(s.recovered_from)
+                        s.recovered_from = None
+                self.editor.notify_changed()
+                self._title_base = f"Intus — {st.name}"
+            doc.mark_saved(rev)
+            self._add_recent(target)
+            log.info("saved the study %s to %s", st.name, target)
+            self.statusBar().showMessage(f"Study saved to {target}", 5000)
+            return Path(manifest)
+
+        if wait:
+            try:
+                return done(fn(lambda *_a: None, None))
+            except (IntusError, OSError) as e:
+                self.report_error("Cannot save the study", e)
+                return None
+        return self.run_job(Job(f"save {snap.name}", fn), done, "Cannot save the study")
+
+    def export_report(self, path: str | Path | None = None, *, identify: bool = False, html: bool = False) -> Any:
+        """File > Export report: the open study's report (:func:`intus.engine.report.export_report`,
+        de-identified unless ``identify``) as a PDF at ``path`` (asked for when not given), as a job
+        (its handle; ``None`` when the dialog is cancelled)."""
+        from intus.engine.report import report_job
+
+        if path is None:
+            path, _ = QFileDialog.getSaveFileName(self, "Export report", "report.pdf", "PDF (*.pdf)")
+            if not path:
+                return None
+        snap = self.doc.snapshot()
+        if snap.root is None:
+            snap.root = self.doc.study.root
+        return self.run_job(report_job(snap, Path(path), identify=identify, html=html),
+                            lambda written: self.statusBar().showMessage(f"Report written to {written['pdf']}", 5000),
+                            "Cannot export the report")
+
+    def save_study_as(self, folder: str | Path | None = None, *, wait: bool = False) -> Any:
+        """Save the open study into ``folder`` (asked for when not given; see :meth:`save_study`)."""
+        if folder is None:
+            folder = self.ask_study_folder()
+            if not folder:
+                return None
+        return self.save_study(folder, wait=wait)
+
+    def ask_study_folder(self) -> str | None:
+        """The folder to save the study into (a dialog; tests replace this method)."""
+        return QFileDialog.getExistingDirectory(self, "Save the study into folder", self._last_dir()) or None
+
+    def ask_save_study(self) -> str:
+        """``"save"``, ``"discard"`` or ``"cancel"`` for a study with unsaved changes (a modal
+        question; tests answer it by patching ``QMessageBox.exec``)."""
+        names = "\n".join(f"  • {s.layer.name}" for s in self.editor.modified_sessions)
+        box = QMessageBox(QMessageBox.Warning, "Unsaved changes",
+                          f"The study “{self.doc.study.name}” has unsaved changes"
+                          + (f", among them edits of these label maps:\n{names}" if names else ".")
+                          + "\n\nSave the study?",
+                          QMessageBox.Save | QMessageBox.Discard | QMessageBox.Cancel, self)
+        box.setDefaultButton(QMessageBox.Save)
+        r = box.exec()
+        return {QMessageBox.Save: "save", QMessageBox.Discard: "discard"}.get(r, "cancel")
+
+    def ask_add_or_close(self, p: Path) -> str:
+        """``"add"`` (to the open study), ``"close"`` (the open study) or ``"cancel"`` when
+        something is opened while a study is open (a modal question; tests answer it by
+        patching ``QMessageBox.exec``: Yes adds, No closes)."""
+        box = QMessageBox(QMessageBox.Question, "A study is open",
+                          f"Add {p.name} to the open study “{self.doc.study.name}”, or close the study "
+                          "and open it on its own?", QMessageBox.Yes | QMessageBox.No | QMessageBox.Cancel, self)
+        box.button(QMessageBox.Yes).setText("Add to this study")
+        box.button(QMessageBox.No).setText("Close this study")
+        box.setDefaultButton(QMessageBox.Yes)
+        r = box.exec()
+        return {QMessageBox.Yes: "add", QMessageBox.No: "close"}.get(r, "cancel")
+
+    def _scan_then_open(self, p: Path, how: str = "new") -> JobHandle:
         def fn(progress, cancel):
             try:
                 from intus.engine.io import dicom
@@ -429,9 +634,9 @@ class MainWindow(QMainWindow):
                 raise InputError(f"DICOM folders cannot be read in this installation ({e})", p) from e
             return dicom.scan(p, progress=progress, cancel=cancel)
 
-        return self.run_job(Job(f"scan {p.name}", fn), lambda s: self._on_series(p, s), f"Cannot open {p.name}")
+        return self.run_job(Job(f"scan {p.name}", fn), lambda s: self._on_series(p, s, how), f"Cannot open {p.name}")
 
-    def _on_series(self, p: Path, series: list) -> None:
+    def _on_series(self, p: Path, series: list, how: str = "new") -> None:
         """Open the one series of a scanned folder, or the one the user chooses; the scan is
         passed on (the folder is not read twice)."""
         summaries = [s.summary() for s in series]
@@ -441,7 +646,7 @@ class MainWindow(QMainWindow):
         choices = series_choices(summaries)
         uid = choices[0].get("uid") if len(choices) == 1 else self.choose_series(p, choices)
         if uid:
-            self._start_load(p, str(uid), scanned=series)
+            self._start_load(p, str(uid), scanned=series, how=how)
 
     def choose_series(self, folder: Path, summaries: list[dict[str, Any]]) -> str | None:
         """Ask which series to open (a modal dialog; tests replace this method)."""
@@ -456,6 +661,9 @@ class MainWindow(QMainWindow):
             folder = QFileDialog.getExistingDirectory(self, "Folder for the demo study", self._last_dir())
             if not folder:
                 return None
+        how = self.resolve_unsaved_study()
+        if how is None:
+            return None
         out = Path(folder)
 
         def fn(progress, cancel):
@@ -468,6 +676,8 @@ class MainWindow(QMainWindow):
 
         def done(doc: Document) -> None:
             self._add_recent(out)
+            if how == "discard":
+                self.discard_unsaved()
             self.set_document(doc)
 
         return self.run_job(Job("demo study", fn), done, "Cannot generate the demo study")
@@ -518,21 +728,34 @@ class MainWindow(QMainWindow):
         """Run predictor ``name`` on the open study as a job, with the inputs and settings of
         its settings dialog (:class:`app.predictors.PredictorDoor`); its meshes / label maps
         / images become layers. Bad settings or missing inputs: an error, nothing runs."""
+        from intus.engine.prediction import Prediction
+
+        from .model.document import prediction_layers
+
         door = self.predictor_door
         try:
             pred = self.registry.get(name)
-            job = self.registry.job(name, door.inputs(pred), door.values(pred))
+            inputs, values = door.inputs(pred), door.values(pred)
+            job = self.registry.job(name, inputs, values)
         except IntusError as e:
             self.statusBar().showMessage(f"Cannot run {name}: {e}", 10000)
             self.report_error(f"Cannot run {name}", e)
             door.changed.emit(name)
             return None
 
+        made: list[Prediction] = []  # the result with its settings and provenance, saved with the study
+
         def produce(progress, cancel):
             result = job.fn(progress, cancel)
-            return result, layers_from_result(result)
+            made.append(Prediction.of(name, result, values, inputs))
+            made[0].exporter = pred  # its own export is saved with the study
+            return result, prediction_layers(made[0])
 
         def added(result, layers) -> None:
+            study = self.doc.study
+            if made and made[0] not in study.predictions:  # a result without layers is kept too
+                study.predictions.append(made[0])
+                self.doc.mark_modified()
             others = [k for k, v in (result or {}).items() if not layers_from_result(v)] \
                 if isinstance(result, dict) else []
             log.info("%s: %d layer(s) added%s", name, len(layers),
@@ -800,6 +1023,14 @@ class MainWindow(QMainWindow):
         return (folder, fmt.lower()) if folder else None
 
     # -- shutdown -------------------------------------------------------------------------------
+    def _confirm_close(self) -> bool:
+        """Unsaved changes of the study are saved or discarded (:meth:`ask_save_study`), or
+        the close is cancelled (``False``)."""
+        how = self.resolve_unsaved_study()
+        if how == "discard":
+            self.discard_unsaved()
+        return how is not None
+
     def showEvent(self, ev) -> None:
         super().showEvent(ev)
         if not self._recovery_offered:
@@ -807,7 +1038,7 @@ class MainWindow(QMainWindow):
             QTimer.singleShot(0, self.offer_recovery)
 
     def closeEvent(self, ev) -> None:
-        if not self._closing and not self.editor.files.confirm_close():
+        if not self._closing and not self._confirm_close():
             ev.ignore()
             return
         self._closing = True

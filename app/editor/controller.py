@@ -182,7 +182,7 @@ class EditorController(QObject):
         cur = self.win.current_image_layer()
         imgs = [l for l in scene.members() if isinstance(l, ImageLayer)]
         for cand in ([cur] if cur is not None else []) + imgs[::-1]:
-            if cand in imgs and cand.array.shape == layer.array.shape and cand.geometry.isclose(layer.geometry):
+            if cand in imgs and cand.array.shape[:3] == layer.array.shape[:3] and cand.geometry.isclose(layer.geometry):
                 return cand
         return None
 
@@ -241,7 +241,7 @@ class EditorController(QObject):
         nm, n = base, 2
         while nm in taken:
             nm, n = f"{base} {n}", n + 1
-        lm = LabelMap(np.zeros(ref.array.shape, dtype=np.uint8), ref.geometry, tab, name=nm,
+        lm = LabelMap(np.zeros(ref.array.shape[:3], dtype=np.uint8), ref.geometry, tab, name=nm,
                       provenance={"method": "manual", "grid_of": ref.name})
         layer = LabelLayer(lm, space=scene.space, opacity=0.5)
         self.win.add_layer(layer)

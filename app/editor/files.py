@@ -199,7 +199,7 @@ class SessionFiles:
             if ref is not None:
                 cancel.raise_if_cancelled()
                 progress(0.5, f"laying {p.name} onto the grid of {ref.name}")
-                lm, how = labelmap_on_grid(lm, ref.geometry, ref.array.shape)
+                lm, how = labelmap_on_grid(lm, ref.geometry, ref.array.shape[:3])
             return lm, how
 
         def done(out) -> LabelLayer:
@@ -333,7 +333,7 @@ class SessionFiles:
 def _fits(lm: LabelMap, doc) -> bool:
     for scene in (doc.volume, doc.dxa):
         ref = scene.reference
-        if ref is not None and tuple(ref.array.shape) == lm.shape and ref.geometry.isclose(lm.geometry):
+        if ref is not None and tuple(ref.array.shape[:3]) == lm.shape and ref.geometry.isclose(lm.geometry):
             return True
     return False
 

@@ -70,6 +70,9 @@ def generate_phantom(window, folder: str | Path | None = None, seed: int | None 
         if not got:
             return None
         folder, seed, sex = got
+    how = window.resolve_unsaved_study() if hasattr(window, "resolve_unsaved_study") else "new"
+    if how is None:  # the open study's unsaved changes: cancelled
+        return None
     out = Path(folder)
     job = phantom_job(out, 0 if seed is None else int(seed), sex)
 
@@ -77,6 +80,8 @@ def generate_phantom(window, folder: str | Path | None = None, seed: int | None 
         doc.source_path = out
         if hasattr(window, "_add_recent"):
             window._add_recent(out)
+        if how == "discard":
+            window.discard_unsaved()
         window.set_document(doc)
 
     return window.run_job(job, done, "Cannot generate the phantom")

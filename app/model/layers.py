@@ -115,6 +115,8 @@ class ImageLayer(Layer):
         if p99 <= p1:
             p99 = p1 + 1.0
         self.auto_window = (float(p99 - p1), float((p99 + p1) / 2.0))
+        if image.rgb:  # RGB: the full 0..255 on every channel (as napari)
+            self.auto_window = (255.0, 127.5)
         super().__init__(image.name, visible=visible, opacity=opacity,
                          space=space or ("dxa" if role.startswith("dxa") else "volume"))
         self.colormap = colormap
@@ -220,9 +222,110 @@ class MeshLayer(Layer):
     def __init__(self, mesh: Mesh, *, visible: bool = True, opacity: float = 1.0,
                  outline: bool | None = None) -> None:
         self.mesh = mesh
+        #: the :class:`MeshGroupLayer` this mesh is a part of (None: a layer of its own)
+        self.group: MeshGroupLayer | None = None
+        #: drawing caches the views build off the GUI thread (:func:`prepare_drawing`)
+        self.cache: dict[str, Any] = {}
         super().__init__(mesh.name, visible=visible, opacity=opacity, space="world")
         self.color = tuple(int(c) for c in mesh.color)
         self.outline = default_outline(mesh.name) if outline is None else bool(outline)
+
+    @property
+    def drawn(self) -> bool:
+        """Whether it is shown: visible, and so is its group (if any)."""
+        return bool(self.visible and (self.group is None or self.group.visible))
+
+    @property
+    def drawn_opacity(self) -> float:
+        """Its opacity times its group's (0..1)."""
+        return float(self.opacity) * (1.0 if self.group is None else float(self.group.opacity))
+
+
+class MeshGroupLayer(Layer):
+    """Many meshes shown as one layer (a prediction's bones): ``children`` are
+    :class:`MeshLayer` objects (not in the :class:`LayerList` themselves) with their own
+    visibility, colour and outline; the group's ``visible`` / ``opacity`` apply on top.
+
+    A child's change is emitted by the group as ``changed(child, attribute)``, so a layer
+    list forwards it as ``layer_changed(child, attribute)`` (``child.group`` is the group).
+    What is saved is plain: :attr:`meshes` (the :class:`~engine.mesh.Mesh` objects, their
+    names) and :attr:`visibility`.
+    """
+
+    kind = "mesh_group"
+
+    def __init__(self, name: str, meshes: list[Mesh], *, visible: bool = True, opacity: float = 1.0,
+                 outline: bool | None = None) -> None:
+        super().__init__(name, visible=visible, opacity=opacity, space="world")
+        self.children: list[MeshLayer] = []
+        for m in meshes:
+            child = MeshLayer(m, outline=outline)
+            child.group = self
+            child.changed.connect(self._child_changed)
+            self.children.append(child)
+
+    def _child_changed(self, child: Layer, attr: str) -> None:
+        self.changed.emit(child, attr)
+
+    @property
+    def meshes(self) -> list[Mesh]:
+        return [c.mesh for c in self.children]
+
+    @property
+    def names(self) -> list[str]:
+        return [c.name for c in self.children]
+
+    @property
+    def visibility(self) -> list[bool]:
+        """Each part's own visibility, in the order of :attr:`meshes`."""
+        return [bool(c.visible) for c in self.children]
+
+    @visibility.setter
+    def visibility(self, flags: list[bool]) -> None:
+        for c, v in zip(self.children, flags):
+            c.visible = bool(v)
+
+    def set_all_visible(self, visible: bool) -> None:
+        """Show (``True``) or hide every part; the group itself is shown when showing all."""
+        for c in self.children:
+            c.visible = bool(visible)
+        if visible:
+            self.visible = True
+
+    def hide_all(self) -> None:
+        self.set_all_visible(False)
+
+    def show_all(self) -> None:
+        self.set_all_visible(True)
+
+    def child(self, name: str) -> MeshLayer:
+        for c in self.children:
+            if c.name == name:
+                return c
+        raise KeyError(name)
+
+
+#: functions ``fn(mesh_layer)`` that views register to fill ``MeshLayer.cache`` with what
+#: they draw (VTK polydata, ...); :func:`prepare_drawing` runs them, off the GUI thread
+DRAWING_PREPARERS: list[Callable[[MeshLayer], None]] = []
+
+
+def mesh_members(layer: Layer) -> list[MeshLayer]:
+    """The mesh layers ``layer`` draws: itself (a mesh), its children (a group), or none."""
+    if isinstance(layer, MeshGroupLayer):
+        return list(layer.children)
+    return [layer] if isinstance(layer, MeshLayer) else []
+
+
+def prepare_drawing(layer: Layer) -> None:
+    """Build the views' drawing caches of ``layer``'s meshes (:data:`DRAWING_PREPARERS`).
+    Thread-safe for a layer not yet shown: run it in the job that made the layer."""
+    for m in mesh_members(layer):
+        for fn in list(DRAWING_PREPARERS):
+            try:
+                fn(m)
+            except Exception:  # a cache is an optimisation: the view builds it itself
+                log.exception("preparing the drawing of %s failed", m.name)
 
 
 class LayerList:
@@ -269,6 +372,10 @@ class LayerList:
     def of_kind(self, kind: str, space: str | None = None) -> list[Layer]:
         return [l for l in self._layers if l.kind == kind and (space is None or l.space == space)]
 
+    def meshes(self) -> list[MeshLayer]:
+        """Every mesh layer drawn, group children included (:func:`mesh_members`), in order."""
+        return [m for layer in self._layers for m in mesh_members(layer)]
+
     def _forward(self, layer: Layer, attr: str) -> None:
         self.layer_changed.emit(layer, attr)
 
@@ -306,11 +413,14 @@ def dxa_layers(dxa: DxaScan) -> list[ImageLayer]:
 
 def layers_from_result(result: Any) -> list[Layer]:
     """Layers for every mesh, label map or image found in a predictor result (nested
-    dicts, lists and tuples are searched)."""
+    dicts, lists and tuples are searched). A list or tuple of several meshes becomes one
+    :class:`MeshGroupLayer` named after its key (``bone_meshes`` -> "bone meshes")."""
     out: list[Layer] = []
 
-    def walk(v: Any, bones: bool = False) -> None:
-        if isinstance(v, Mesh):
+    def walk(v: Any, bones: bool = False, key: str = "meshes") -> None:
+        if isinstance(v, (list, tuple)) and len(v) > 1 and all(isinstance(x, Mesh) for x in v):
+            out.append(MeshGroupLayer(key.replace("_", " "), list(v), outline=True if bones else None))
+        elif isinstance(v, Mesh):
             out.append(MeshLayer(v, outline=True if bones else None))  # bone meshes: outlined
         elif isinstance(v, LabelMap):
             out.append(LabelLayer(v))
@@ -318,10 +428,10 @@ def layers_from_result(result: Any) -> list[Layer]:
             out.append(ImageLayer(v))
         elif isinstance(v, dict):
             for k, x in v.items():
-                walk(x, bones or "bone" in str(k).lower())
+                walk(x, bones or "bone" in str(k).lower(), str(k))
         elif isinstance(v, (list, tuple)):
             for x in v:
-                walk(x, bones)
+                walk(x, bones, key)
 
     walk(result)
     return out

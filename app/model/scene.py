@@ -114,7 +114,7 @@ class GridScene:
             self.geometry = self.shape = self.view = None
             self.shape_c, self.spacing_c = (1, 1, 1), (1.0, 1.0, 1.0)
         else:
-            self.geometry, self.shape = ref.geometry, tuple(ref.array.shape)
+            self.geometry, self.shape = ref.geometry, tuple(ref.array.shape[:3])  # RGB: (k, j, i, 3)
             self.view = canonical_view(self.geometry)
             shp = self.view.apply(np.empty(self.shape, dtype=np.uint8))
             self.shape_c = tuple(int(n) for n in shp.shape)  # type: ignore[assignment]
@@ -145,7 +145,7 @@ class GridScene:
 
     # -- data -----------------------------------------------------------------------------
     def on_grid(self, layer: Layer) -> bool:
-        return (self.geometry is not None and tuple(layer.array.shape) == self.shape
+        return (self.geometry is not None and tuple(layer.array.shape[:3]) == self.shape
                 and layer.geometry.isclose(self.geometry))
 
     def precompute(self, layer: Layer) -> NDArray:
@@ -154,6 +154,10 @@ class GridScene:
         if self.geometry is None or self.on_grid(layer):
             return layer.array
         order = 0 if layer.kind == "labels" else 1
+        if layer.array.ndim == 4:  # an RGB image: each channel on its own
+            return np.stack([np.clip(np.rint(resample_to_grid(
+                layer.array[..., c], layer.geometry, self.geometry, self.shape, order)), 0, 255)  # type: ignore[arg-type]
+                for c in range(layer.array.shape[3])], axis=-1).astype(np.uint8)
         return resample_to_grid(layer.array, layer.geometry, self.geometry, self.shape, order)  # type: ignore[arg-type]
 
     def store(self, layer: Layer, array_kji: NDArray) -> None:
@@ -252,9 +256,10 @@ class GridScene:
         m[:3, 0], m[:3, 1], m[:3, 2], m[:3, 3] = ex, ey, np.cross(ex, ey), w[0]
         return m
 
-    def values_at(self, zyx, keep: Callable[[Layer], bool] | None = None) -> list[tuple[Layer, float | int]]:
+    def values_at(self, zyx, keep: Callable[[Layer], bool] | None = None) -> list[tuple[Layer, float | int | tuple]]:
         """(layer, value) of each visible layer at the nearest voxel of canonical ``zyx``
-        (values of the original data; layers off their grid there are skipped)."""
+        (values of the original data; an RGB image gives an ``(r, g, b)`` tuple of ints;
+        layers off their grid there are skipped)."""
         world = self.canonical_to_world(zyx)
         out: list[tuple[Layer, float | int]] = []
         for layer in self.members(keep):
@@ -262,11 +267,14 @@ class GridScene:
                 continue
             g = layer.geometry
             ijk = np.rint(g.world_to_index(world)).astype(int)
-            nk, nj, ni = layer.array.shape
+            nk, nj, ni = layer.array.shape[:3]
             if nk == 1:
                 ijk[2] = 0
             i, j, k = ijk
             if 0 <= i < ni and 0 <= j < nj and 0 <= k < nk:
                 v = layer.array[k, j, i]
+                if np.ndim(v):  # RGB
+                    out.append((layer, tuple(int(x) for x in v)))
+                    continue
                 out.append((layer, int(v) if layer.kind == "labels" else float(v)))
         return out

@@ -1,5 +1,6 @@
 """The layer dock: one row per layer with visibility, opacity and colour map (images) /
-colour (meshes); label maps list their labels with colour swatches and a checkbox each."""
+colour (meshes); label maps list their labels with colour swatches and a checkbox each; a
+mesh group (a prediction's bones) lists its parts, a checkbox each, with a hide / show all button."""
 from __future__ import annotations
 
 from PySide6.QtCore import Qt, Signal
@@ -7,9 +8,11 @@ from PySide6.QtGui import QColor, QIcon, QPixmap
 from PySide6.QtWidgets import (QColorDialog, QComboBox, QDockWidget, QHeaderView, QPushButton, QSlider,
                                QStyle, QTreeWidget, QTreeWidgetItem)
 
-from ..model.layers import COLORMAPS, ImageLayer, LabelLayer, Layer, LayerList, MeshLayer
+from ..model.layers import COLORMAPS, ImageLayer, LabelLayer, Layer, LayerList, MeshGroupLayer, MeshLayer
 
-_KIND_TEXT = {"image": "image", "labels": "labels", "mesh": "mesh"}
+_KIND_TEXT = {"image": "image", "labels": "labels", "mesh": "mesh", "mesh_group": "meshes"}
+#: item data role of a group part's row: the part's (child :class:`MeshLayer`'s) uid
+PART_ROLE = Qt.UserRole + 2
 
 
 def row_text(layer: Layer) -> str:
@@ -167,6 +170,8 @@ class LayerPanel(QDockWidget):
             elif isinstance(layer, LabelLayer):
                 self._fill_label_rows(item, layer, only_present=True)
                 item.setExpanded(len(layer.table) <= 8)
+            elif isinstance(layer, MeshGroupLayer):
+                self._fill_group_rows(item, layer)
         finally:
             self._updating = False
 
@@ -182,6 +187,35 @@ class LayerPanel(QDockWidget):
             child.setFlags(child.flags() | Qt.ItemIsUserCheckable)
             child.setCheckState(0, Qt.Unchecked if lab.value in layer.hidden else Qt.Checked)
             item.addChild(child)
+
+    def _fill_group_rows(self, item: QTreeWidgetItem, layer: MeshGroupLayer) -> None:
+        """One checkable row per part (no widgets: cheap for a hundred bones) and a
+        "Hide all" / "Show all" button."""
+        btn = QPushButton()
+        btn.setToolTip("hide or show every part")
+        btn.clicked.connect(lambda _=False, l=layer: self.toggle_all(l))
+        self.tree.setItemWidget(item, 2, btn)
+        self.editors[layer.uid] = btn
+        rows = []
+        for c in layer.children:
+            child = QTreeWidgetItem([c.name, "", ""])
+            child.setIcon(0, swatch(c.color))
+            child.setData(0, PART_ROLE, c.uid)
+            child.setFlags(child.flags() | Qt.ItemIsUserCheckable)
+            child.setCheckState(0, Qt.Checked if c.visible else Qt.Unchecked)
+            self.items[c.uid] = child
+            rows.append(child)
+        item.addChildren(rows)
+        self._update_all_button(layer)
+
+    def toggle_all(self, layer: MeshGroupLayer) -> None:
+        """Hide every part when any is shown, else show them all (the group's button)."""
+        layer.set_all_visible(not any(layer.visibility))
+
+    def _update_all_button(self, layer: MeshGroupLayer) -> None:
+        btn = self.editors.get(layer.uid)
+        if isinstance(btn, QPushButton):
+            btn.setText("Hide all" if any(layer.visibility) else "Show all")
 
     def label_item(self, layer: LabelLayer, value: int) -> QTreeWidgetItem:
         item = self.items[layer.uid]
@@ -210,6 +244,11 @@ class LayerPanel(QDockWidget):
             layer.visible = checked
         elif isinstance(layer, LabelLayer):
             layer.set_label_visible(int(item.data(0, Qt.UserRole + 1)), checked)
+        elif isinstance(layer, MeshGroupLayer):
+            uid = item.data(0, PART_ROLE)
+            part = next((c for c in layer.children if c.uid == uid), None)
+            if part is not None:
+                part.visible = checked
         elif isinstance(layer, MeshLayer):
             layer.outline = checked
 
@@ -224,6 +263,8 @@ class LayerPanel(QDockWidget):
         item = self.items.pop(layer.uid, None)
         self.sliders.pop(layer.uid, None)
         self.editors.pop(layer.uid, None)
+        for c in getattr(layer, "children", ()):
+            self.items.pop(c.uid, None)
         if item is not None:
             self.tree.takeTopLevelItem(self.tree.indexOfTopLevelItem(item))
 
@@ -235,7 +276,9 @@ class LayerPanel(QDockWidget):
         try:
             if attr == "visible":
                 item.setCheckState(0, Qt.Checked if layer.visible else Qt.Unchecked)
-            elif attr == "opacity":
+                if getattr(layer, "group", None) is not None:
+                    self._update_all_button(layer.group)
+            elif attr == "opacity" and layer.uid in self.sliders:
                 self.sliders[layer.uid].setValue(int(round(layer.opacity * 100)))
             elif attr in ("name", "modified"):
                 item.setText(0, row_text(layer))

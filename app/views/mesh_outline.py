@@ -29,7 +29,7 @@ from vtkmodules.vtkRenderingCore import vtkActor, vtkPolyDataMapper
 
 from intus.engine.mesh_slicing import MeshSlicer, polylines_to_segments, projected_outline
 
-from ..model.layers import Layer, LayerList, MeshLayer
+from ..model.layers import Layer, LayerList, MeshLayer, mesh_members
 
 log = logging.getLogger(__name__)
 
@@ -159,16 +159,17 @@ class MeshOutlines(QObject):
         return False
 
     def _on_added(self, layer: Layer, index: int) -> None:
-        if layer.kind == "mesh" and self._alive():
+        if mesh_members(layer) and self._alive():
             self.view.request_render()
 
     def _on_removed(self, layer: Layer) -> None:
-        if layer.kind == "mesh" and self._alive():
-            self._drop(layer.uid)
+        if mesh_members(layer) and self._alive():
+            for m in mesh_members(layer):
+                self._drop(m.uid)
             self.view.request_render()
 
     def _on_changed(self, layer: Layer, attr: str) -> None:
-        if layer.kind == "mesh" and attr in _WATCHED and self._alive():
+        if layer.kind in ("mesh", "mesh_group") and attr in _WATCHED and self._alive():
             self.view.request_render()
 
     def _drop(self, uid: int) -> None:
@@ -194,9 +195,8 @@ class MeshOutlines(QObject):
         self._bind(None if sc is None else sc.layers)
         wanted: dict[int, MeshLayer] = {}
         if sc is not None and pl is not None and not sc.empty:
-            for layer in sc.layers:
-                if isinstance(layer, MeshLayer) and layer.visible and getattr(layer, "outline", False) \
-                        and len(layer.mesh.faces):
+            for layer in sc.layers.meshes():  # group parts included
+                if layer.drawn and layer.outline and len(layer.mesh.faces):
                     wanted[layer.uid] = layer
         for uid, o in self.outlines.items():
             if uid not in wanted:

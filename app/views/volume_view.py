@@ -12,7 +12,7 @@ import vtkmodules.vtkRenderingFreeType  # noqa: F401
 from vtkmodules.vtkInteractionStyle import vtkInteractorStyleTrackballCamera
 from vtkmodules.vtkRenderingCore import vtkActor, vtkImageActor, vtkPolyDataMapper, vtkRenderer, vtkTextActor
 
-from ..model.layers import ImageLayer, Layer, LayerList, MeshLayer
+from ..model.layers import DRAWING_PREPARERS, ImageLayer, Layer, LayerList, MeshLayer, mesh_members
 from ..model.scene import CursorMoved, DataChanged, GridScene, LayerChanged, LayersChanged, ReferenceChanged, SceneEvent
 from .base import LAZY_RENDER_3D_MAX_MS, LAZY_RENDER_3D_MS, VtkView
 from .vtk_utils import mesh_to_polydata, to_vtk_matrix
@@ -21,6 +21,15 @@ log = logging.getLogger(__name__)
 
 #: volume rendering works on at most this many voxels along each axis (strided)
 VOLUME_MAX_DIM = 256
+
+
+def prepare_polydata(layer: MeshLayer) -> None:
+    """The 3-D view's polydata of ``layer`` (points, faces, normals) into ``layer.cache``;
+    run off the GUI thread for new layers (:func:`app.model.layers.prepare_drawing`)."""
+    layer.cache["polydata"] = (id(layer.mesh), mesh_to_polydata(layer.mesh))
+
+
+DRAWING_PREPARERS.append(prepare_polydata)
 
 
 class VolumeView(VtkView):
@@ -73,9 +82,8 @@ class VolumeView(VtkView):
         layers.removed.connect(self._on_removed)
         layers.layer_changed.connect(self._on_layer_changed)
         scene.changed.connect(self._on_scene)
-        for layer in layers:
-            if isinstance(layer, MeshLayer):
-                self._add_mesh(layer)
+        for m in layers.meshes():
+            self._add_mesh(m)
         self._update_slices()
         if self.volume_rendering:
             self._build_volume()
@@ -105,16 +113,20 @@ class VolumeView(VtkView):
         self._update_slice(view.orientation)
 
     def _on_added(self, layer: Layer, index: int) -> None:
-        if isinstance(layer, MeshLayer):
-            self._add_mesh(layer)
-            if len(self.mesh_actors) == 1:
+        members = mesh_members(layer)
+        if members:
+            first = not self.mesh_actors
+            for m in members:
+                self._add_mesh(m)
+            if first:
                 self.reset_camera()
             self.request_render()
 
     def _on_removed(self, layer: Layer) -> None:
-        actor = self.mesh_actors.pop(layer.uid, None)
-        if actor is not None:
-            self.renderer.RemoveActor(actor)
+        for m in mesh_members(layer):
+            actor = self.mesh_actors.pop(m.uid, None)
+            if actor is not None:
+                self.renderer.RemoveActor(actor)
         if layer is self.volume_layer:
             self._drop_volume()
         self.request_render()
@@ -123,6 +135,10 @@ class VolumeView(VtkView):
         actor = self.mesh_actors.get(layer.uid)
         if actor is not None:
             self._style_mesh(actor, layer)  # type: ignore[arg-type]
+        elif layer.kind == "mesh_group":  # its visibility / opacity: every part
+            for m in mesh_members(layer):
+                if m.uid in self.mesh_actors:
+                    self._style_mesh(self.mesh_actors[m.uid], m)
         elif layer is self.volume_layer and attr in ("window", "level", "visible"):
             self._update_volume_tf()
         self.request_render()
@@ -145,7 +161,8 @@ class VolumeView(VtkView):
     # -- meshes ------------------------------------------------------------------------------
     def _add_mesh(self, layer: MeshLayer) -> None:
         mapper = vtkPolyDataMapper()
-        mapper.SetInputData(mesh_to_polydata(layer.mesh))
+        got = layer.cache.get("polydata")  # built off the GUI thread (prepare_polydata)
+        mapper.SetInputData(got[1] if got is not None and got[0] == id(layer.mesh) else mesh_to_polydata(layer.mesh))
         mapper.ScalarVisibilityOff()
         actor = vtkActor()
         actor.SetMapper(mapper)
@@ -159,8 +176,8 @@ class VolumeView(VtkView):
     def _style_mesh(actor: vtkActor, layer: MeshLayer) -> None:
         p = actor.GetProperty()
         p.SetColor(*(c / 255.0 for c in layer.color))
-        p.SetOpacity(float(layer.opacity))
-        actor.SetVisibility(bool(layer.visible and layer.opacity > 0))
+        p.SetOpacity(layer.drawn_opacity)
+        actor.SetVisibility(bool(layer.drawn and layer.drawn_opacity > 0))
 
     # -- slices in 3-D -----------------------------------------------------------------------
     def set_show_slices(self, on: bool) -> None:
@@ -211,8 +228,11 @@ class VolumeView(VtkView):
             return
         layer: ImageLayer = imgs[-1]  # type: ignore[assignment]
         a = layer.array
-        steps = [max(1, int(np.ceil(n / VOLUME_MAX_DIM))) for n in a.shape]
+        steps = [max(1, int(np.ceil(n / VOLUME_MAX_DIM))) for n in a.shape[:3]]
         a = np.ascontiguousarray(a[::steps[0], ::steps[1], ::steps[2]])
+        if a.ndim == 4:  # an RGB image: rendered by its luminance
+            from intus.engine.image import luminance
+            a = luminance(a)
         if a.dtype not in (np.uint8, np.int16, np.uint16, np.float32):
             a = a.astype(np.float32)
         img = vtkImageData()

@@ -98,6 +98,25 @@ def _private_recovery_dir(tmp_path_factory):
         os.environ["INTUS_RECOVERY_DIR"] = old
 
 
+@pytest.fixture(autouse=True)
+def _default_answers(request, monkeypatch):
+    """The main window's modal questions about the open study (save / discard / cancel on
+    close; add to it / close it on open) answer "discard" and "close" -- what the window did
+    before it asked -- unless a test asks for ``real_questions`` (and answers them by
+    patching ``QMessageBox.exec``): no test can hang on a question nobody answers."""
+    if "real_questions" in request.fixturenames:
+        return
+    from intus.app.main_window import MainWindow
+
+    monkeypatch.setattr(MainWindow, "ask_save_study", lambda self: "discard")
+    monkeypatch.setattr(MainWindow, "ask_add_or_close", lambda self, p: "close")
+
+
+@pytest.fixture
+def real_questions():
+    """Keep the main window's real questions (see ``_default_answers``)."""
+
+
 @pytest.fixture(scope="module")
 def _module_window(qapp, tmp_path_factory):
     """One main window per test module (creating the VTK views costs about half a second)."""
@@ -113,6 +132,7 @@ def _module_window(qapp, tmp_path_factory):
     win.show()
     QTest.qWaitForWindowExposed(win)
     yield win
+    win.doc.mark_saved(win.doc.revision)  # tests leave studies unsaved: no question at the end
     win.close()  # shuts the VTK views down while the X server is still there
     win.deleteLater()
     qapp.processEvents()

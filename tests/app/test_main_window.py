@@ -268,7 +268,7 @@ class Scanned:
 
 def test_several_dicom_series_ask_which_one(window, tmp_path, monkeypatch):
     started = []
-    monkeypatch.setattr(window, "_start_load", lambda p, uid, scanned=None: started.append((p, uid)))
+    monkeypatch.setattr(window, "_start_load", lambda p, uid, scanned=None, **_kw: started.append((p, uid)))
     monkeypatch.setattr(window, "choose_series", lambda folder, s: s[1]["uid"])
     summaries = [Scanned({"uid": "1.2.3", "number": 1, "files": 3}), Scanned({"uid": "1.2.4", "number": 2, "files": 9})]
     window._on_series(tmp_path, summaries)

@@ -51,7 +51,7 @@ def test_menu_lists_predictors_disables_missing_inputs_and_runs_one_as_a_job(win
     qtbot.waitUntil(lambda: len(window.doc.layers) == n_layers + 1, timeout=10000)
     layer = window.doc.layers.by_name("predicted")
     assert layer.kind == "mesh" and layer.uid in window.view3d.mesh_actors
-    assert window.doc.study.meshes[-1] is layer.mesh
+    assert layer.mesh in window.doc.study.predictions[-1].objects()  # saved with the prediction
     assert window.layer_panel.items[layer.uid].text(0) == "predicted"
     window.doc.layers.by_name("body").visible = False  # the body surface hides the organ
     px = ui.grab(window.view3d).astype(int)

@@ -158,8 +158,8 @@ def test_running_skel_passes_the_file_draws_bones_and_clearing_restores_intus(sk
     result, pairs = handle.result
     assert result["model_file"] == str(good)
     qtbot.waitUntil(lambda: len(w.doc.layers) > n_layers, timeout=5000)
-    names = [layer.name for layer in w.doc.layers]
-    assert {"pelvis", "femur_r", "humerus_l"} <= set(names)
+    bones = w.doc.layers.by_name("bone meshes")  # one layer, a part per bone
+    assert bones.kind == "mesh_group" and {"pelvis", "femur_r", "humerus_l"} <= set(bones.names)
     w.doc.layers.by_name("skel skin").visible = False  # only the bones now
     w.view3d.reset_camera()
     px = ui.grab(w.view3d).astype(int)

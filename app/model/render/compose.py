@@ -53,7 +53,9 @@ def window_to_index(data: NDArray, low: float, high: float,
 
 @dataclass
 class ImagePlane:
-    """One image layer's slice: ``data`` (h, w), intensities ``low``..``high`` over ``lut``."""
+    """One image layer's slice: ``data`` (h, w), intensities ``low``..``high`` over ``lut``;
+    or an RGB slice ``data`` (h, w, 3) uint8, ``low``..``high`` stretched to 0..255 on
+    every channel alike (napari's contrast limits on RGB; ``lut`` unused)."""
 
     data: NDArray
     low: float
@@ -115,6 +117,9 @@ def _image_rgba32(p: ImagePlane, out32: NDArray[np.uint32]) -> None:
     integer images go through one 256/65536-entry table indexed by the raw bit pattern
     (cached per window/level), so a slice is one table lookup and nothing else."""
     data = p.data
+    if data.ndim == 3:
+        _rgb_rgba32(p, out32)
+        return
     kind, size = data.dtype.kind, data.dtype.itemsize
     if kind in "iu" and size <= 2:
         key = (data.dtype.str, float(p.low), float(p.high), p.lut.tobytes())
@@ -131,6 +136,22 @@ def _image_rgba32(p: ImagePlane, out32: NDArray[np.uint32]) -> None:
         np.take(table, u, out=out32)
         return
     np.take(_lut32(p.lut), window_to_index(data, p.low, p.high), out=out32)
+
+
+def _rgb_rgba32(p: ImagePlane, out32: NDArray[np.uint32]) -> None:
+    """An RGB slice ``(h, w, 3)`` as packed RGBA: the same window on each channel (one
+    256-entry table for uint8 data; the identity table for the full 0..255 window)."""
+    out8 = out32.view(np.uint8).reshape(*out32.shape, 4)
+    data = p.data
+    if data.dtype == np.uint8:
+        if float(p.low) == 0.0 and float(p.high) == 255.0:
+            out8[..., :3] = data
+        else:
+            table = window_to_index(np.arange(256, dtype=np.float32), p.low, p.high)
+            np.take(table, data, out=out8[..., :3])
+    else:
+        window_to_index(data, p.low, p.high, out=out8[..., :3])
+    out8[..., 3] = 255
 
 
 def _blend32(dst: NDArray[np.uint32], src: NDArray[np.uint32], a) -> None:

@@ -76,7 +76,8 @@ def test_save_in_each_format_reads_back_exactly_and_removes_the_recovery_file(ed
     win.act_save_labels.trigger()  # no file yet: Save asks where (Save As), then writes in a job
     qtbot.waitUntil(lambda: not s.modified, timeout=10000)
     assert [f for _, f in asked[0]] == [".nii.gz", ".nrrd", ".seg.nrrd"]  # no DICOM source: no DICOM-SEG
-    assert not rec[0].exists() and not layer.modified and not win.windowTitle().endswith("*")
+    assert not rec[0].exists() and not layer.modified
+    assert win.windowTitle().endswith(" *")  # the label map's file is saved, the study (a new layer) is not
     assert not win.layer_panel.items[layer.uid].text(0).endswith("*")
     assert s.path == target
     for name in ("edits.nii.gz", "edits.nrrd", "edits.seg.nrrd"):
@@ -168,11 +169,11 @@ def test_close_prompt_cancel_discard_and_save(qtbot, tmp_path, volume_study_no_m
     layer = win.editor.new_labelmap("tissues")
     _paint(qtbot, win)
     rec = win.editor.autosave_now()[0]
-    asked = []
-    win.ask_save_changes = lambda sessions: asked.append([x.layer for x in sessions]) or "cancel"
+    asked = []  # one question on close: the study's (its label maps included)
+    win.ask_save_study = lambda: asked.append([x.layer for x in win.editor.modified_sessions]) or "cancel"
     assert not win.close()  # Cancel: the window stays, nothing is lost
     assert win.isVisible() and asked == [[layer]] and rec.exists()
-    win.ask_save_changes = lambda sessions: "discard"
+    win.ask_save_study = lambda: "discard"
     assert win.close()
     assert not rec.exists()  # Discard: the recovery file goes too
     win.deleteLater()
@@ -181,11 +182,14 @@ def test_close_prompt_cancel_discard_and_save(qtbot, tmp_path, volume_study_no_m
     win.set_study(volume_study)
     layer = win.editor.new_labelmap("tissues")
     _paint(qtbot, win)
-    target = tmp_path / "saved.nrrd"
-    win.ask_save_changes = lambda sessions: "save"
-    win.ask_save_path = lambda sess, formats: target
-    assert win.close()  # Save: asks where, writes, then closes
-    np.testing.assert_array_equal(read_labels_any(target).array, layer.array)
+    target = tmp_path / "saved"
+    win.ask_save_study = lambda: "save"
+    win.ask_study_folder = lambda: str(target)
+    assert win.close()  # Save: asks where, writes the study with the label map, then closes
+    from intus.engine.study import Study
+
+    back = {lm.name: lm for lm in Study.load(target).labels}
+    np.testing.assert_array_equal(back[layer.name].array, layer.array)
     win.deleteLater()
 
 

@@ -1,6 +1,6 @@
 import numpy as np
 
-from intus.app.model.layers import (ImageLayer, LabelLayer, LayerList, MeshLayer, Signal, layers_from_result,
+from intus.app.model.layers import (ImageLayer, LabelLayer, LayerList, MeshGroupLayer, MeshLayer, Signal, layers_from_result,
                         layers_from_study)
 from intus.engine.geometry import Geometry
 from intus.engine.image import Image
@@ -68,4 +68,30 @@ def test_layers_from_study_and_from_nested_results(volume_study, dxa_study):
                                                             ("labels", "")]
     m = Mesh(np.eye(3), [[0, 1, 2]], name="tri")
     found = layers_from_result({"bone_meshes": [m, m], "pose": np.zeros(3), "x": {"y": (m,)}})
-    assert [type(l) for l in found] == [MeshLayer] * 3
+    assert [type(l) for l in found] == [MeshGroupLayer, MeshLayer]  # several meshes: one group
+    assert found[0].name == "bone meshes" and found[0].meshes == [m, m]
+    assert all(c.outline for c in found[0].children)  # bones: outlined
+
+
+def test_a_group_layer_has_parts_with_their_own_visibility_and_forwards_their_changes():
+    meshes = [Mesh(np.eye(3) + i, [[0, 1, 2]], name=f"bone {i}", color=(10 * i, 0, 0)) for i in range(5)]
+    group = MeshGroupLayer("bones", meshes)
+    layers = LayerList([group])
+    seen = []
+    layers.layer_changed.connect(lambda l, a: seen.append((l, a)))
+    assert len(layers) == 1 and len(layers.meshes()) == 5 and group.names == [m.name for m in meshes]
+    part = group.child("bone 2")
+    assert part.group is group and part.color == (20, 0, 0) and part.drawn
+    part.visible = False
+    assert seen == [(part, "visible")] and group.visibility == [True, True, False, True, True]
+    group.visible = False  # the whole group: every part undrawn, their own flags kept
+    assert not any(c.drawn for c in group.children) and group.visibility[0]
+    group.hide_all()
+    assert group.visibility == [False] * 5
+    group.show_all()
+    assert group.visible and all(c.drawn for c in group.children)
+    group.opacity = 0.5
+    part.opacity = 0.5
+    assert part.drawn_opacity == 0.25
+    group.visibility = [True, False, True, False, True]
+    assert [c.visible for c in group.children] == [True, False, True, False, True]

@@ -34,3 +34,42 @@ def test_panel_mirrors_the_model_both_ways(qtbot, volume_study):
     assert panel.current_layer() is mesh
     layers.remove(mesh)
     assert panel.tree.topLevelItemCount() == 2 and mesh.uid not in panel.items
+
+
+def test_a_group_layer_is_one_row_with_a_checkable_row_per_part_and_hide_all(qtbot, volume_study):
+    import numpy as np
+
+    from intus.app.model.layers import MeshGroupLayer
+    from intus.engine.mesh import Mesh
+
+    panel = LayerPanel()
+    qtbot.addWidget(panel)
+    meshes = [Mesh(np.eye(3) + i, [[0, 1, 2]], name=f"rib {i}") for i in range(12)]
+    group = MeshGroupLayer("bones", meshes)
+    layers = LayerList([ImageLayer(volume_study.images[0])])
+    panel.set_layers(layers)
+    layers.append(group)
+    assert panel.tree.topLevelItemCount() == 2
+    row = panel.items[group.uid]
+    assert row.childCount() == 12 and row.child(3).text(0) == "rib 3" and not row.isExpanded()
+    # view -> model: a part's checkbox, the group's checkbox, the hide / show all button
+    part = group.children[3]
+    panel.items[part.uid].setCheckState(0, Qt.Unchecked)
+    assert not part.visible and group.visible and sum(group.visibility) == 11
+    panel.tree.setCurrentItem(panel.items[part.uid])
+    assert panel.current_layer() is group
+    button = panel.editors[group.uid]
+    assert button.text() == "Hide all"
+    button.click()
+    assert not any(group.visibility) and button.text() == "Show all"
+    assert all(row.child(n).checkState(0) == Qt.Unchecked for n in range(12))
+    button.click()
+    assert all(group.visibility) and button.text() == "Hide all"
+    row.setCheckState(0, Qt.Unchecked)
+    assert not group.visible
+    # model -> view
+    group.children[5].visible = False
+    assert panel.items[group.children[5].uid].checkState(0) == Qt.Unchecked
+    group.children[5].color = (1, 2, 3)  # the swatch follows (no error for a part)
+    layers.remove(group)
+    assert panel.tree.topLevelItemCount() == 1 and part.uid not in panel.items
