@@ -271,7 +271,7 @@ def _nifti_field(b: bytes, r: random.Random) -> bytes:
         val = _field_value(fmt, r)
         a[off:off + len(val)] = val
     out = bytes(a)
-    return gzip.compress(out, 1) if gz else out
+    return gzip.compress(out, 1, mtime=0) if gz else out
 
 
 def _nifti_extension(b: bytes, r: random.Random) -> bytes:
@@ -309,7 +309,7 @@ def _nifti_extension(b: bytes, r: random.Random) -> bytes:
             if end > ext + 8:
                 raw[r.randrange(ext + 8, end)] = r.randrange(256)
     out = bytes(raw)
-    return gzip.compress(out, 1) if gz else out
+    return gzip.compress(out, 1, mtime=0) if gz else out
 
 
 def _cifti_xml(b: bytes, r: random.Random) -> bytes:
