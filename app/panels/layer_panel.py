@@ -5,7 +5,7 @@ from __future__ import annotations
 
 from PySide6.QtCore import Qt, Signal
 from PySide6.QtGui import QColor, QIcon, QPixmap
-from PySide6.QtWidgets import (QColorDialog, QComboBox, QDockWidget, QHeaderView, QPushButton, QSlider,
+from PySide6.QtWidgets import (QColorDialog, QComboBox, QDockWidget, QHeaderView, QMenu, QPushButton, QSlider,
                                QStyle, QTreeWidget, QTreeWidgetItem)
 
 from ..model.layers import COLORMAPS, ImageLayer, LabelLayer, Layer, LayerList, MeshGroupLayer, MeshLayer
@@ -93,6 +93,10 @@ class LayerPanel(QDockWidget):
         self._updating = False
         self.tree.itemChanged.connect(self._on_item_changed)
         self.tree.currentItemChanged.connect(self._on_current)
+        #: ``fn(menu, layer)`` that fills a row's context menu (the window's exports, app/exports.py)
+        self.menu_filler = None
+        self.tree.setContextMenuPolicy(Qt.CustomContextMenu)
+        self.tree.customContextMenuRequested.connect(self._on_context_menu)
 
     # -- model ------------------------------------------------------------------------------
     def set_layers(self, layers: LayerList) -> None:
@@ -124,6 +128,22 @@ class LayerPanel(QDockWidget):
 
     def select(self, layer: Layer) -> None:
         self.tree.setCurrentItem(self.items[layer.uid])
+
+    def context_menu(self, layer: Layer) -> QMenu:
+        """The context menu of ``layer``'s row (filled by :attr:`menu_filler`)."""
+        menu = QMenu(self.tree)
+        if self.menu_filler is not None:
+            self.menu_filler(menu, layer)
+        return menu
+
+    def _on_context_menu(self, pos) -> None:
+        layer = self.layer_of(self.tree.itemAt(pos))
+        if layer is None:
+            return
+        menu = self.context_menu(layer)
+        if menu.actions():
+            menu.exec(self.tree.viewport().mapToGlobal(pos))
+        menu.deleteLater()
 
     # -- rows -------------------------------------------------------------------------------
     def _add_row(self, layer: Layer) -> None:

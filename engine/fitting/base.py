@@ -94,6 +94,24 @@ class BodyFit:
                     flagged=bool(params.get("flagged", False)), reason=str(params.get("reason", "")))
 
 
+def fit_landmarks(fit: BodyFit) -> dict[str, NDArray[np.float64]]:
+    """The fitted body's landmark joints (the body model's ``landmarks``: pelvis, hips, knees,
+    ...) at the fit: ``{name: (3,) world LPS mm}`` from ``fit.joints``. ``ModelError`` for a
+    body model other than Anny; ``InputError`` when the fit does not carry the model's joints."""
+    from ..errors import ModelError
+
+    if fit.model_name != "anny":
+        raise ModelError(f"landmarks are known for the Anny body model, not {fit.model_name!r}")
+    from ..body.anny_model import anny_model
+
+    model = anny_model()
+    joints = np.asarray(fit.joints, float)
+    if joints.shape != (model.num_joints, 3):
+        raise InputError(f"this fit carries {len(joints)} joints, not the body model's {model.num_joints}: "
+                         "fit the body again to export its landmarks")
+    return {name: joints[i].copy() for name, i in model.landmarks.items()}
+
+
 def write_fit_folder(folder: str | Path, params: dict[str, Any], arrays: dict[str, NDArray],
                      meshes: dict[str, Mesh], metrics: dict[str, Any]) -> Path:
     """Write a fit folder: ``fit.npz`` (``arrays``), ``NAME`` for each mesh of ``meshes``

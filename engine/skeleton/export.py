@@ -30,6 +30,8 @@
 
   Spline multipliers (the bone scales of the knee's translation functions) are folded into
   the spline values, so no ``MultiplierFunction`` is needed.
+* :func:`write_points` / :func:`read_points` -- named points (joint centres, landmarks; LPS mm)
+  as ``.json`` or ``.csv``.
 * :func:`write_mot` -- poses as an OpenSim motion file (``.mot``: rotations in degrees,
   translations in metres, one row per frame).
 """
@@ -497,6 +499,45 @@ def write_osim(skeleton: SubjectSkeleton, path: str | Path, name: str = "intus_s
     text = '<?xml version="1.0" encoding="UTF-8" ?>\n' + ET.tostring(doc, encoding="unicode") + "\n"
     write_text_atomic(p, text)
     return p
+
+
+def write_points(points: dict[str, Any], path: str | Path, meta: dict[str, Any] | None = None) -> Path:
+    """Named 3-D points (joint centres, landmarks: ``{name: (3,) mm}``, world = DICOM LPS) to
+    ``path``: ``.json`` -> ``{**meta, "frame": "LPS mm", "joints": {name: [x, y, z]}}``;
+    ``.csv`` -> a header ``name,x_mm,y_mm,z_mm`` and one row a point (LPS mm, 3 decimals).
+    ``InputError`` for another suffix or a point that is not 3 numbers. Atomic."""
+    p = Path(path)
+    rows = {}
+    for k, v in points.items():
+        a = np.asarray(v, float).reshape(-1)
+        if a.shape != (3,) or not np.isfinite(a).all():
+            raise InputError(f"point {k!r} is not three finite coordinates (mm)", p)
+        rows[str(k)] = a.round(3)
+    suffix = p.suffix.lower()
+    if suffix == ".json":
+        text = json.dumps({"frame": "LPS mm", **(meta or {}), "joints": {k: a.tolist() for k, a in rows.items()}},
+                          indent=1)
+    elif suffix == ".csv":
+        text = "name,x_mm,y_mm,z_mm\n" + "".join(
+            f"{k if ',' not in k else chr(34) + k + chr(34)},{a[0]:.3f},{a[1]:.3f},{a[2]:.3f}\n"
+            for k, a in rows.items())
+    else:
+        raise InputError(f"points are written as .json or .csv, not {p.suffix or 'no suffix'!r}", p)
+    p.parent.mkdir(parents=True, exist_ok=True)
+    write_text_atomic(p, text + ("\n" if suffix == ".json" else ""))
+    return p
+
+
+def read_points(path: str | Path) -> dict[str, NDArray[np.float64]]:
+    """``{name: (3,) mm}`` from a file :func:`write_points` wrote (``.json`` or ``.csv``)."""
+    import csv
+
+    p = Path(path)
+    if p.suffix.lower() == ".json":
+        return {k: np.asarray(v, float) for k, v in json.loads(p.read_text())["joints"].items()}
+    with open(p, newline="") as fh:
+        return {r["name"]: np.array([float(r["x_mm"]), float(r["y_mm"]), float(r["z_mm"])])
+                for r in csv.DictReader(fh)}
 
 
 def export_skeleton(skeleton: SubjectSkeleton, folder: str | Path, q: Any = None,

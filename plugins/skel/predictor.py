@@ -317,11 +317,11 @@ def bone_joint_targets(result: Mapping[str, Any]) -> dict[str, NDArray[np.float6
 def export_result(result: Mapping[str, Any], folder: str | Path, formats: Any = ("obj", "ply", "stl", "glb"),
                   name: str = "skel") -> dict[str, Any]:
     """Write a prediction: ``<name>.osim`` (+ ``Geometry/``), ``<name>.mot``, ``meshes/``
-    (posed bones), ``joints.json`` (mm) and ``metrics.json``; a published-SKEL prediction
+    (posed bones), ``joints.json`` and ``joints.csv`` (LPS mm) and ``metrics.json``; a published-SKEL prediction
     (no OpenSim model) writes ``meshes/``, ``skel_params.json`` (betas, pose in rad, the
     model file) and the two JSON files. Returns the paths."""
     from intus.engine.atomic import write_text_atomic
-    from intus.engine.skeleton.export import export_skeleton, write_bone_meshes
+    from intus.engine.skeleton.export import export_skeleton, write_bone_meshes, write_points
 
     out = Path(folder)
     if "skeleton" in result:
@@ -340,8 +340,8 @@ def export_result(result: Mapping[str, Any], folder: str | Path, formats: Any = 
                          "scapulothoracic_r/l: here the scapula's contact point on the thorax "
                          "ellipsoid, in the .osim the centre of the sphere the scapula turns about, "
                          "the contact distance further in along that joint frame's z axis")
-    write_text_atomic(out / "joints.json", json.dumps({**meta, "joints": joints}, indent=1))
+    paths["joints"] = write_points(joints, out / "joints.json", meta)
+    paths["joints_csv"] = write_points(joints, out / "joints.csv")
     write_text_atomic(out / "metrics.json", json.dumps(result.get("metrics", {}), indent=1, default=float))
-    paths["joints"] = out / "joints.json"
     paths["metrics"] = out / "metrics.json"
     return paths

@@ -231,3 +231,28 @@ class Ui:
 @pytest.fixture
 def ui() -> type[Ui]:
     return Ui
+
+
+@pytest.fixture
+def anny_point_fit():
+    """A factory of fitted bodies: ``anny_point_fit(shape)`` is the Anny body of ``shape`` (model
+    pose, at the origin, its real joints) as a :class:`PointFit` result, as if fitted to an MRI
+    (no optimisation: a few seconds)."""
+    def make(shape):
+        import torch
+
+        from intus.engine.body.model import WorldTransform
+        from intus.engine.fitting.points import PointFit
+        from intus.engine.fitting.store import BodyFitResult
+        from intus.plugins.skel.predictor import FittedBody, _body_model, body_surface
+
+        model = _body_model("anny")
+        verts, faces = body_surface(FittedBody("anny", dict(shape), None, None, None, None, np.zeros(3)), model)
+        with torch.no_grad():
+            joints = model(model.shape_from_dict(shape)).joints[0].double().numpy()  # zero pose, as body_surface
+        pose = model.zero_pose()[0].detach().to(torch.float64).numpy()
+        fit = PointFit("anny", dict(shape), pose, np.zeros(3), WorldTransform(), verts, joints, faces,
+                       metrics={"mean_mm": 0.0, "p95_mm": 0.0, "volume_diff_pct": 0.0}, tight_vertices=verts.copy())
+        return BodyFitResult.of(fit, source={"item": "Demo T1 MRI", "mask": "threshold"})
+
+    return make

@@ -161,6 +161,10 @@ def test_fit_on_a_dxa_scan_saves_the_fit_and_prints_metrics(tmp_path):
     model = load_osim(osim)
     assert len(model.bodies) >= 20
     assert any((tmp_path / "skel").rglob("*.mot"))
+    from intus.engine.skeleton.export import read_points  # the joint centres as JSON and CSV, alike
+
+    j_json, j_csv = (read_points(tmp_path / "skel" / f"joints.{e}") for e in ("json", "csv"))
+    assert list(j_csv) == list(j_json) and all(np.allclose(j_csv[k], j_json[k]) for k in j_json)
     bad = intus("predict", "nope", str(tmp_path / "fit"), "--out", str(tmp_path / "x"))
     assert bad.returncode == 2 and "no predictor named 'nope'" in bad.stderr
 

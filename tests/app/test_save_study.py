@@ -51,23 +51,6 @@ def _wait_idle(win, qtbot, timeout=60000):
     assert not errors, errors
 
 
-def anny_point_fit():
-    """A :class:`PointFit` of the Anny body of :data:`SHAPE` (model pose, at the origin)."""
-    import torch
-
-    from intus.engine.body.model import WorldTransform
-    from intus.engine.fitting.points import PointFit
-    from intus.engine.fitting.store import BodyFitResult
-    from intus.plugins.skel.predictor import FittedBody, _body_model, body_surface
-
-    model = _body_model("anny")
-    verts, faces = body_surface(FittedBody("anny", dict(SHAPE), None, None, None, None, np.zeros(3)), model)
-    pose = model.zero_pose()[0].detach().to(torch.float64).numpy()
-    fit = PointFit("anny", dict(SHAPE), pose, np.zeros(3), WorldTransform(), verts, np.zeros((1, 3)), faces,
-                   metrics={"mean_mm": 0.0, "p95_mm": 0.0, "volume_diff_pct": 0.0}, tight_vertices=verts.copy())
-    return BodyFitResult.of(fit, source={"item": "Demo T1 MRI", "mask": "threshold"})
-
-
 def _meshes_shown(win) -> int:
     return sum(len(getattr(l, "children", None) or [l]) for l in win.doc.layers if "mesh" in l.kind)
 
@@ -81,7 +64,8 @@ def _layers(win) -> dict[tuple[str, str], object]:
     return out
 
 
-def test_a_study_with_every_layer_kind_is_saved_and_reopened_exactly(window, qtbot, tmp_path, monkeypatch, real_questions):
+def test_a_study_with_every_layer_kind_is_saved_and_reopened_exactly(window, qtbot, tmp_path, monkeypatch, real_questions,
+                                                                    anny_point_fit):
     from intus.engine.demo import make_demo_study
     from intus.engine.predictors import Registry
     from intus.plugins.skel.predictor import SkelPredictor
@@ -103,7 +87,7 @@ def test_a_study_with_every_layer_kind_is_saved_and_reopened_exactly(window, qtb
     s.editor.paint_at((8.0, 8.0, 0.0))  # (i, j, k): in a corner, outside the body
     assert (seg.array != before).any() and win.windowTitle().endswith(" *")
     # a fit (its layers) and a skel prediction on it
-    fit = anny_point_fit()
+    fit = anny_point_fit(SHAPE)
     win.doc.study.fits.append(fit)
     from intus.app.model.fitting.layers import fit_layers
 

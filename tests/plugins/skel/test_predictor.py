@@ -54,6 +54,12 @@ def test_skel_predicts_bones_joints_and_pose_inside_the_body(anny, posed, regist
     model = load_osim(paths["osim"])
     assert "knee_angle_r" in model.coordinate_names and not model.warnings
     assert json.loads(paths["joints"].read_text())["frame"] == "LPS mm"
+    from intus.engine.skeleton.export import read_points
+
+    csv_joints = read_points(paths["joints_csv"])  # the same joints as CSV (what `intus predict` writes)
+    assert set(csv_joints) == set(joints)
+    for k, v in joints.items():
+        np.testing.assert_allclose(csv_joints[k], v, atol=5e-4)
     assert (tmp_path / "out" / "skel.mot").is_file()
 
 
