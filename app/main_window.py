@@ -6,6 +6,8 @@ import logging
 from pathlib import Path
 from typing import Any, Callable
 
+import numpy as np
+
 from PySide6.QtCore import QSettings, Qt, QTimer
 from PySide6.QtGui import QAction, QKeySequence
 from PySide6.QtWidgets import (QComboBox, QFileDialog, QGridLayout, QInputDialog, QLabel, QMainWindow,
@@ -34,16 +36,43 @@ log = logging.getLogger(__name__)
 MAX_RECENT = 10
 #: seconds between autosaves of edited label maps (setting ``editor/autosave_s``)
 AUTOSAVE_S = 5.0
-#: window/level presets: name -> (window, level), "auto" or "full"
+#: window/level presets: name -> (window, level) in the image's units, "auto", "full" or
+#: ("pct", low %, high %) (percentiles of the image's intensities: MR has no absolute scale)
 WL_PRESETS: dict[str, Any] = {
     "Auto (1–99 %)": "auto",
     "Full range": "full",
+    "T1 body": ("pct", 0.5, 99.5),
+    "Fat": ("pct", 50.0, 99.9),
     "Soft tissue 400/40": (400.0, 40.0),
     "Lung 1500/-600": (1500.0, -600.0),
     "Bone 2000/300": (2000.0, 300.0),
     "Brain 80/40": (80.0, 40.0),
 }
 CT_ONLY = ("Soft tissue 400/40", "Lung 1500/-600", "Bone 2000/300", "Brain 80/40")
+MR_ONLY = ("T1 body", "Fat")
+#: what the preset box shows when the window/level matches none of its presets (after a drag)
+CUSTOM_PRESET = "Custom"
+
+
+def presets_for(modality: str) -> list[str]:
+    """Names of the :data:`WL_PRESETS` that suit an image of DICOM ``modality`` ("CT": the
+    Hounsfield presets; "MR": the percentile ones; others: auto and full range only)."""
+    m = (modality or "").upper()
+    return [n for n in WL_PRESETS
+            if (n not in CT_ONLY or m == "CT") and (n not in MR_ONLY or m == "MR")]
+
+
+def preset_window(layer: ImageLayer, name: str) -> tuple[float, float]:
+    """(window, level) of preset ``name`` for ``layer``, in the image's intensity units."""
+    p = WL_PRESETS[name]
+    if p == "auto":
+        return layer.auto_window
+    if p == "full":
+        lo, hi = layer.value_range
+        return (max(hi - lo, 1e-6), (hi + lo) / 2)
+    if p[0] == "pct":
+        return layer.percentile_window(p[1], p[2])
+    return (float(p[0]), float(p[1]))
 
 
 def series_choices(summaries: list[dict[str, Any]]) -> list[dict[str, Any]]:
@@ -275,6 +304,15 @@ class MainWindow(QMainWindow):
         m.addAction(self.act_save_study)
         m.addAction(self.act_save_study_as)
         m.addAction(self.act_export_report)
+        # File > Export: the current layer's exports and a screenshot (app/exports.py); the same
+        # exports in a layer row's context menu
+        from . import exports
+
+        self.export_menu = m.addMenu("E&xport")
+        self.export_menu.aboutToShow.connect(
+            lambda: exports.fill_menu(self.export_menu, self, self.layer_panel.current_layer()))
+        exports.fill_menu(self.export_menu, self, None)
+        self.layer_panel.menu_filler = lambda menu, layer: exports.fill_menu(menu, self, layer)
         m.addSeparator()
         m.addAction(self.act_open_labels)
         m.addAction(self.act_save_labels)
@@ -328,8 +366,11 @@ class MainWindow(QMainWindow):
         tb.addWidget(QLabel(" W/L "))
         self.preset_combo = QComboBox()
         self.preset_combo.setToolTip("Window/level preset of the current image")
-        self.preset_combo.activated.connect(lambda i: self.apply_preset(self.preset_combo.itemText(i)))
+        self.preset_combo.activated.connect(self._on_preset_activated)
         tb.addWidget(self.preset_combo)
+        self.wl_label = QLabel("")
+        self.wl_label.setToolTip("Window width / level of the current image (image units)")
+        tb.addWidget(self.wl_label)
         tb.addSeparator()
         tb.addWidget(QLabel(" DXA "))
         self.dxa_combo = QComboBox()
@@ -352,6 +393,8 @@ class MainWindow(QMainWindow):
             return False
         self.doc = doc
         doc.changed.connect(lambda d=doc: self._update_title() if d is self.doc else None)
+        doc.layers.layer_changed.connect(
+            lambda _l, attr, d=doc: self._update_wl_readout() if d is self.doc and attr in ("window", "level") else None)
         for v in self.slice_views:
             v.set_scene(doc.volume)
         self.dxa_view.set_scene(doc.dxa)
@@ -867,26 +910,49 @@ class MainWindow(QMainWindow):
         if not hasattr(self, "preset_combo"):
             return
         layer = self.current_image_layer()
-        ct = layer is not None and layer.modality.upper() == "CT"
         self.preset_combo.blockSignals(True)
         self.preset_combo.clear()
-        for name in WL_PRESETS:
-            if ct or name not in CT_ONLY:
-                self.preset_combo.addItem(name)
+        for name in presets_for(layer.modality if layer is not None else ""):
+            self.preset_combo.addItem(name)
         self.preset_combo.blockSignals(False)
         self.preset_combo.setEnabled(layer is not None)
+        self._update_wl_readout()
+
+    def _on_preset_activated(self, i: int) -> None:
+        name = self.preset_combo.itemText(i)
+        if name in WL_PRESETS:
+            self.apply_preset(name)
+
+    def _update_wl_readout(self) -> None:
+        """Show the current image's W/L and the preset it matches ("Custom" if none)."""
+        if not hasattr(self, "wl_label"):
+            return
+        targets = self._preset_targets()
+        layer = targets[0] if targets else None
+        if layer is None:
+            self.wl_label.setText("")
+            return
+        self.wl_label.setText(f" W {layer.window:.4g}  L {layer.level:.4g} ")
+        match = next((n for n in (self.preset_combo.itemText(i) for i in range(self.preset_combo.count()))
+                      if n in WL_PRESETS and np.allclose(preset_window(layer, n), (layer.window, layer.level),
+                                                         rtol=1e-6, atol=1e-6)), None)
+        self.preset_combo.blockSignals(True)
+        ci = self.preset_combo.findText(CUSTOM_PRESET)
+        if match is None:
+            if ci < 0:
+                self.preset_combo.addItem(CUSTOM_PRESET)
+                ci = self.preset_combo.count() - 1
+            self.preset_combo.setCurrentIndex(ci)
+        else:
+            if ci >= 0:
+                self.preset_combo.removeItem(ci)
+            self.preset_combo.setCurrentIndex(self.preset_combo.findText(match))
+        self.preset_combo.blockSignals(False)
 
     def apply_preset(self, name: str) -> None:
         """Apply window/level preset ``name`` (a key of :data:`WL_PRESETS`)."""
-        p = WL_PRESETS[name]
         for layer in self._preset_targets():
-            if p == "auto":
-                layer.reset_window()
-            elif p == "full":
-                lo, hi = layer.value_range
-                layer.set_window_level(max(hi - lo, 1e-6), (hi + lo) / 2)
-            else:
-                layer.set_window_level(*p)
+            layer.set_window_level(*preset_window(layer, name))
 
     def reset_view(self) -> None:
         """Reset zoom/pan of the shown views and the window/level of their images."""

@@ -187,8 +187,13 @@ class EditorController(QObject):
         return None
 
     def follow_current_layer(self, layer: Layer | None) -> None:
-        """An image chosen in the layer list becomes the one thresholds and statistics use
-        (when it lies on the grid of the label map being edited)."""
+        """A label map chosen in the layer list becomes the one being edited (when it can be
+        edited); an image chosen there becomes the one thresholds and statistics use (when it
+        lies on the grid of the label map being edited)."""
+        if isinstance(layer, LabelLayer):
+            if (self.active is None or layer is not self.active.layer) and self.can_edit(layer) is None:
+                self.activate(layer)
+            return
         s = self.active
         if s is None or not isinstance(layer, ImageLayer) or layer is s.image_layer:
             return

@@ -13,7 +13,7 @@ from __future__ import annotations
 import logging
 from typing import Any
 
-from PySide6.QtCore import QTimer, Signal
+from PySide6.QtCore import Qt, QTimer, Signal
 from PySide6.QtGui import QBrush, QColor
 from PySide6.QtWidgets import (QCheckBox, QComboBox, QDockWidget, QFormLayout, QGroupBox, QHBoxLayout,
                                QHeaderView, QLabel, QLineEdit, QPushButton, QScrollArea, QTableWidget,
@@ -22,6 +22,7 @@ from PySide6.QtWidgets import (QCheckBox, QComboBox, QDockWidget, QFormLayout, Q
 from intus.engine.jobs import Job
 
 from ..model.fitting.layers import is_fit_layer
+from ..model.fitting.names import display_name
 from ..model.fitting.weights import CHOICE_TEXT, WeightSpec, all_weight_specs, changed
 
 log = logging.getLogger(__name__)
@@ -220,7 +221,8 @@ class FitPanel(QDockWidget):
             self.fields[kind][spec.name] = w
             if spec.name in kept:
                 self._set_value(spec, w, kept[spec.name])
-            self.weights_form.addRow(spec.name, w)
+            self.weights_form.addRow(display_name(spec.name), w)
+            self.weights_form.labelForField(w).setToolTip(spec.name)  # the engine's key
         self.weights_box.setTitle(f"Weights and options ({kind})")
 
     @staticmethod
@@ -380,10 +382,23 @@ class FitPanel(QDockWidget):
         self._fill(self.params_table, params)
 
     @staticmethod
+    def row_title(key: str) -> str:
+        """What a metrics / parameters row shows for ``key`` (``"weight: lr_shape"`` ->
+        ``"Shape learning rate"``, ``"mean_mm"`` -> ``"Mean surface distance (mm)"``)."""
+        head, sep, name = key.partition(": ")
+        if not sep:
+            return display_name(key)
+        if head == "weight":
+            return display_name(name)
+        return f"{head.capitalize()}: {name if head == 'shape' else display_name(name)}"
+
+    @staticmethod
     def _fill(table: QTableWidget, rows: list[tuple[str, Any]], red: bool = False) -> None:
         table.setRowCount(len(rows))
         for r, (k, v) in enumerate(rows):
-            a, b = QTableWidgetItem(str(k)), QTableWidgetItem(_fmt(v))
+            a, b = QTableWidgetItem(FitPanel.row_title(str(k))), QTableWidgetItem(_fmt(v))
+            a.setData(Qt.UserRole, str(k))  # the engine's key
+            a.setToolTip(str(k))
             if red and k in ("flagged", "reason"):
                 for it in (a, b):
                     it.setForeground(QBrush(FLAG_RED))
@@ -393,10 +408,11 @@ class FitPanel(QDockWidget):
             table.setItem(r, 1, b)
 
     def metric_rows(self) -> dict[str, str]:
-        """The metrics table as ``{metric: shown value}`` (tests, copy)."""
+        """The metrics table as ``{metric key: shown value}`` (tests, copy)."""
         t = self.metrics_table
-        return {t.item(r, 0).text(): t.item(r, 1).text() for r in range(t.rowCount())}
+        return {t.item(r, 0).data(Qt.UserRole): t.item(r, 1).text() for r in range(t.rowCount())}
 
     def param_rows(self) -> dict[str, str]:
+        """The parameters table as ``{"shape: k" / "input: k" / "weight: k": shown value}``."""
         t = self.params_table
-        return {t.item(r, 0).text(): t.item(r, 1).text() for r in range(t.rowCount())}
+        return {t.item(r, 0).data(Qt.UserRole): t.item(r, 1).text() for r in range(t.rowCount())}

@@ -142,6 +142,19 @@ class ImageLayer(Layer):
     def reset_window(self) -> None:
         self.set_window_level(*self.auto_window)
 
+    def percentile_window(self, lo_pct: float, hi_pct: float) -> tuple[float, float]:
+        """(window, level) spanning the ``lo_pct``..``hi_pct`` percentiles of the finite
+        intensities (a strided sample of at most ~1e6 voxels), in the image's units.
+        Cached per (lo_pct, hi_pct): the image's voxels do not change under a layer."""
+        cache = self.__dict__.setdefault("_pct_windows", {})
+        key = (float(lo_pct), float(hi_pct))
+        if key not in cache:
+            sample = _sample(self.image.array).astype(np.float64, copy=False)
+            finite = sample[np.isfinite(sample)]
+            lo, hi = ((float(v) for v in np.percentile(finite, key)) if finite.size else (0.0, 0.0))
+            cache[key] = (hi - lo, (hi + lo) / 2.0) if hi > lo else self.auto_window
+        return cache[key]
+
     @property
     def limits(self) -> tuple[float, float]:
         """(low, high) intensities mapped to the ends of the colour map."""

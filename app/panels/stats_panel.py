@@ -93,14 +93,16 @@ class StatsPanel(QDockWidget):
 
         ctl = getattr(self.win, "editor", None)
         if ctl is not None and ctl.active is not None:
-            return ctl.active.layer, ctl.active.image_layer
-        layer = self.win.layer_panel.current_layer()
+            layer, img = ctl.active.layer, ctl.active.image_layer
+        else:
+            layer, img = self.win.layer_panel.current_layer(), None
         if not isinstance(layer, LabelLayer):
             return None, None
-        img = self.win.current_image_layer()
-        if not isinstance(img, ImageLayer) or img.array.shape != layer.array.shape or \
-                not img.geometry.isclose(layer.geometry, tol=1e-3):
-            img = None
+        if img is None:  # any image on the map's grid: the current one first, then the top one
+            cur = self.win.current_image_layer()
+            imgs = [l for l in self.win.doc.layers if isinstance(l, ImageLayer)][::-1]
+            img = next((c for c in ([cur] if cur is not None else []) + imgs
+                        if c.array.shape == layer.array.shape and c.geometry.isclose(layer.geometry, tol=1e-3)), None)
         return layer, img
 
     def schedule(self) -> None:

@@ -130,18 +130,45 @@ def test_window_level_drag_changes_intensities_in_the_expected_direction(window,
     assert layer.level < layer.auto_window[1]
     assert px1[body].mean() > px0[body].mean() + 5
     np.testing.assert_array_equal(window.doc.volume.cursor, cursor)  # a drag is not a click
+    assert window.preset_combo.currentText() == "Custom"  # a drag leaves every preset
     w1 = layer.window
     ui.drag(ax, c, c + QPointF(80, 0), Qt.LeftButton)  # right: wider window, less contrast
     px2 = ui.grab(ax).astype(int)[..., 0]
     assert layer.window > w1
     assert np.ptp(px2[body & (px2 < 255) & (px2 > 0)]) < np.ptp(px1[body & (px1 < 255) & (px1 > 0)])
+    assert window.wl_label.text().split() == ["W", f"{layer.window:.4g}", "L", f"{layer.level:.4g}"]
     # presets and reset
     window.apply_preset("Full range")
     lo, hi = layer.value_range
     assert layer.limits == pytest.approx((lo, hi))
+    assert window.preset_combo.currentText() == "Full range"
+    assert window.wl_label.text().split() == ["W", f"{hi - lo:.4g}", "L", f"{(hi + lo) / 2:.4g}"]
     window.act_reset.trigger()
     assert layer.limits == pytest.approx(layer.auto_window[1] + np.array([-0.5, 0.5]) * layer.auto_window[0])
-    assert window.preset_combo.count() == 2  # MR: Auto and Full range only
+    assert window.preset_combo.currentText().startswith("Auto")
+    names = [window.preset_combo.itemText(i) for i in range(window.preset_combo.count())]
+    assert names == ["Auto (1–99 %)", "Full range", "T1 body", "Fat"]  # MR: no Hounsfield presets
+    body_vals = layer.array[layer.array > 0]
+    window.apply_preset("Fat")  # the bright half of the intensities
+    assert layer.limits[0] == pytest.approx(np.percentile(layer.array, 50.0))
+    assert layer.limits[1] == pytest.approx(np.percentile(layer.array, 99.9))
+    assert layer.limits[1] <= body_vals.max() and window.preset_combo.currentText() == "Fat"
+
+
+def test_ct_images_get_the_hounsfield_presets(window, volume_study):
+    mr = volume_study.images[0]
+    volume_study.images[0] = Image(mr.array.astype(np.int16) - 1000, mr.geometry, name="CT", modality="CT")
+    window.set_study(volume_study)
+    names = [window.preset_combo.itemText(i) for i in range(window.preset_combo.count())]
+    assert names == ["Auto (1–99 %)", "Full range", "Soft tissue 400/40", "Lung 1500/-600",
+                     "Bone 2000/300", "Brain 80/40"]
+    layer = window.axial.active_image()
+    window.preset_combo.activated.emit(names.index("Lung 1500/-600"))  # the user picks lung
+    assert (layer.window, layer.level) == (1500.0, -600.0)
+    assert window.preset_combo.currentText() == "Lung 1500/-600"
+    assert window.wl_label.text().split() == ["W", "1500", "L", "-600"]
+    layer.set_window_level(1500.0, -500.0)  # as the view's drag does
+    assert window.preset_combo.currentText() == "Custom"
 
 
 def test_right_drag_zooms_middle_drag_pans_and_reset(window, volume_study, ui):

@@ -354,6 +354,45 @@ def test_labels_are_added_renamed_and_picked_in_the_panel(ed, qtbot):
     assert f"tumour ({value})" in children
 
 
+def test_paint_mode_ends_on_esc_anywhere_and_when_another_tool_is_chosen(ed, qtbot):
+    win = ed
+    ctl, view = win.editor, win.axial
+    new_map(win)
+    pos = inside_pos(view)
+    cur = ctl.cursor_of(view)
+    ctl.set_tool("paint")
+    qtbot.mouseMove(view, pos)
+    assert cur.visible
+    win.editor_panel.tool_buttons["fill"].click()  # another tool: the brush is put away
+    assert ctl.tool == "fill" and not cur.visible
+    assert [n for n, a in ctl.tool_actions.items() if a.isChecked()] == ["fill"]
+    for focus in (view, win.layer_panel.tree):  # Esc from the view and from a dock
+        ctl.set_tool("paint")
+        focus.setFocus()
+        qtbot.keyClick(focus, Qt.Key_Escape)
+        assert ctl.tool == "navigate" and not cur.visible
+
+
+def test_the_editor_edits_the_label_map_selected_in_the_layers_panel(ed, qtbot):
+    win = ed
+    ctl = win.editor
+    first = new_map(win)
+    second = new_map(win)
+    assert ctl.active.layer is second
+    win.layer_panel.tree.setCurrentItem(win.layer_panel.items[first.uid])
+    assert ctl.active.layer is first
+    assert win.editor_panel.map_combo.currentData() == first.uid
+    image = win.doc.layers.by_name("MRI")
+    win.layer_panel.tree.setCurrentItem(win.layer_panel.items[image.uid])  # an image: map kept
+    assert ctl.active.layer is first and ctl.active.image_layer is image
+    view = win.axial
+    pos = inside_pos(view)
+    ctl.set_tool("paint")
+    qtbot.mousePress(view, Qt.LeftButton, pos=pos)
+    qtbot.mouseRelease(view, Qt.LeftButton, pos=pos)
+    assert first.labelmap.array.any() and not second.labelmap.array.any()
+
+
 def test_b_paints_while_editing_and_cycles_dxa_images_otherwise(window, dxa_study, qtbot):
     win = window
     win.set_study(dxa_study)

@@ -11,6 +11,7 @@ import time
 
 import numpy as np
 import pytest
+from PySide6.QtCore import Qt
 
 from intus.app.model.document import available_inputs, build_document
 from intus.app.model.fitting.layers import FIT_COLOR, FIT_OPACITY, FLAGGED_COLOR, is_fit_layer
@@ -118,6 +119,33 @@ def test_the_weights_form_lists_the_fit_options_with_their_defaults(window, pane
     assert panel.run_button.isEnabled()
 
 
+def test_options_and_metrics_are_shown_by_their_human_names_with_units(window, panel, dxa_study,
+                                                                     volume_study_no_mesh, qtbot, monkeypatch):
+    from intus.app.model.fitting.names import DISPLAY_NAMES, display_name
+    from intus.engine.fitting.run import known_weights
+
+    window.set_study(dxa_study)
+    form = panel.weights_form
+    shown = {form.labelForField(w).text(): name for name, w in panel.fields["dxa"].items()}
+    assert shown["Shape learning rate"] == "lr_shape"  # the key behind the label is unchanged
+    assert shown["Working pixel size (mm)"] == "work_spacing_mm"
+    assert form.labelForField(panel.fields["dxa"]["lr_shape"]).toolTip() == "lr_shape"
+    assert set(shown.values()) == set(panel.fields["dxa"])
+    for kind in ("dxa", "mri", "mesh"):  # every option of every fit has a name in the one table
+        assert set(known_weights(kind)) <= set(DISPLAY_NAMES), kind
+    assert len(set(DISPLAY_NAMES.values())) == len(DISPLAY_NAMES)  # no two keys look alike
+    assert display_name("new_gap_mm") == "New gap (mm)" and display_name("spread_pct") == "Spread (%)"
+    FakeFit(monkeypatch, [mri_result()])
+    window.set_study(volume_study_no_mesh)
+    handle = panel.run_fit()
+    qtbot.waitUntil(lambda: handle.done, timeout=10000)
+    t = panel.metrics_table
+    titles = {t.item(r, 0).data(Qt.UserRole): t.item(r, 0).text() for r in range(t.rowCount())}
+    assert titles["mean_mm"] == "Mean surface distance (mm)"
+    assert titles["p95_mm"] == "95th percentile surface distance (mm)"
+    assert panel.metric_rows()["mean_mm"] == "3.2"  # keys unchanged for copies and tests
+
+
 def test_a_dxa_fit_runs_as_a_job_and_shows_metrics_outline_and_agreement(window, panel, dxa_study, qtbot,
                                                                       ui, monkeypatch):
     fake = FakeFit(monkeypatch, [dxa_result(), dxa_result(True, "IoU 0.31 is below 0.85")])
@@ -174,7 +202,8 @@ def test_a_dxa_fit_runs_as_a_job_and_shows_metrics_outline_and_agreement(window,
     assert tuple(next(l for l in fits if l.kind == "mesh").color) == FLAGGED_COLOR
     assert panel.flag_label.isVisible() and "IoU 0.31 is below 0.85" in panel.flag_label.text()
     t = panel.metrics_table
-    r = next(i for i in range(t.rowCount()) if t.item(i, 0).text() == "flagged")
+    r = next(i for i in range(t.rowCount()) if t.item(i, 0).data(Qt.UserRole) == "flagged")
+    assert t.item(r, 0).text() == "Flagged"
     assert t.item(r, 1).text() == "True" and t.item(r, 1).foreground().color().red() > 200
 
 

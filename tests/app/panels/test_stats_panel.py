@@ -87,3 +87,43 @@ def test_caption_says_which_bones_bt_covers(window, volume_study_no_mesh, qtbot)
         assert "BT covers: long bones (femur" in win.stats_panel.caption.text()
     finally:
         layer.labelmap.provenance = old
+
+
+def test_mean_sd_from_any_image_on_the_grid_and_columns_fit(window, volume_study_no_mesh, qtbot):
+    from intus.engine.geometry import Geometry
+    from intus.engine.image import Image
+    from intus.engine.labels import LabelMap, LabelTable
+
+    win = window
+    st = volume_study_no_mesh
+    mr = st.images[0]
+    # a second series on a coarser grid of its own, with a label map on that grid: it is not
+    # the current image (nor the reference), yet it shares the label map's grid
+    g2 = Geometry(origin=mr.geometry.origin, spacing=mr.geometry.spacing * 2.0, direction=mr.geometry.direction)
+    shape2 = tuple(n // 2 for n in mr.array.shape)
+    rng = np.random.default_rng(1)
+    t2 = rng.normal(300.0, 25.0, shape2).astype(np.float32)
+    lab = np.zeros(shape2, np.uint8)
+    lab[1:4, 2:6, 2:6] = 3
+    st.images.append(Image(t2, g2, name="T2", modality="MR"))
+    st.labels.append(LabelMap(lab, g2, LabelTable.named("tissues"), name="T2 tissues"))
+    win.set_study(st)
+    win.doc.layers.by_name("T2").visible = False  # hidden, it still shares the grid
+    layer = win.doc.layers.by_name("T2 tissues")
+    win.layer_panel.select(layer)
+    assert win.current_image_layer() is not win.doc.layers.by_name("T2")
+    panel = win.stats_panel
+    panel.refresh(now=True)
+    assert panel.source[1] is win.doc.layers.by_name("T2").image
+    assert "intensities of T2" in panel.caption.text()
+    vals = t2[lab == 3].astype(np.float64)
+    assert float(_cell(panel, 0, 4)) == round(vals.mean(), 2)
+    assert float(_cell(panel, 0, 5)) == round(vals.std(), 2)
+    # every column is at least as wide as its widest cell and its header: nothing is cut
+    panel.raise_()
+    qtbot.wait(10)
+    head = panel.table.horizontalHeader()
+    for c in range(panel.table.columnCount()):
+        need = max(panel.table.sizeHintForColumn(c), head.sectionSizeHint(c))
+        assert panel.table.columnWidth(c) >= need, panel.table.horizontalHeaderItem(c).text()
+    win.layer_panel.raise_()
