@@ -759,13 +759,15 @@ PLACEMENTS = ("learned", "rules")
 
 def place_skeleton(rest_vertices_mm: Any, landmarks: LandmarkSet, generic: GenericSkeleton | None = None,
                    translation_mm: Any = (0.0, 0.0, 0.0), ik_iterations: int = 60,
-                   skeleton: str = "learned") -> SubjectSkeleton:
+                   skeleton: str = "learned", model_path: Any = None) -> SubjectSkeleton:
     """Place, scale and orient the BSM inside a body given its rest surface ``(N, 3)``
     (world LPS mm) and the landmark definitions of its topology. ``translation_mm`` is where
     the model-frame origin lies in the world (the default puts both origins together).
     ``skeleton``: ``"learned"`` (default) corrects the rule-based skeleton by the model
     learned from ANSUR II (:func:`engine.skeleton.learned.learned_skeleton`); ``"rules"``
-    keeps the rule-based placement described in the module docstring."""
+    keeps the rule-based placement described in the module docstring. ``model_path``: a
+    learned skeleton trained by ``intus train skeleton`` (``learned_skeleton.npz``) instead of
+    the shipped one."""
     if skeleton not in PLACEMENTS:
         raise InputError(f"unknown skeleton placement {skeleton!r}: use one of {', '.join(PLACEMENTS)}")
     g = generic or generic_skeleton()
@@ -773,9 +775,9 @@ def place_skeleton(rest_vertices_mm: Any, landmarks: LandmarkSet, generic: Gener
     skin = landmarks.as_dict(v)
     sk = _place_rules(v, skin, g, translation_mm, ik_iterations)
     if skeleton == "learned":
-        from .learned import learned_skeleton
+        from .learned import learned_model, learned_skeleton
 
-        sk = learned_skeleton(sk, v, skin)
+        sk = learned_skeleton(sk, v, skin, learned_model(str(model_path)) if model_path else None)
     return sk
 
 

@@ -258,12 +258,14 @@ def _as_q(q: Any) -> NDArray[np.float64] | None:
 
 
 def build_rig(model: Any, shape: Any = None, landmarks: LandmarkSet | None = None,
-              generic: GenericSkeleton | None = None, ik_iterations: int = 60, skeleton: str = "learned") -> Rig:
+              generic: GenericSkeleton | None = None, ik_iterations: int = 60, skeleton: str = "learned",
+              model_path: Any = None) -> Rig:
     """The rig of ``shape`` (body-model shape ``(1, S)`` or ``{name: value}``; default the
     model's default shape). The rest surface is the body in its zero pose placed by the
     model's native transform (LPS mm); the skeleton's model-frame origin is the world
     origin. ``skeleton``: the placement (:func:`~engine.skeleton.placement.place_skeleton`:
-    ``"learned"``, the default, or ``"rules"``)."""
+    ``"learned"``, the default, or ``"rules"``; ``model_path``: a trained learned skeleton
+    instead of the shipped one)."""
     if isinstance(shape, Mapping):
         shape_t = model.shape_from_dict(dict(shape))
     elif shape is None:
@@ -274,7 +276,7 @@ def build_rig(model: Any, shape: Any = None, landmarks: LandmarkSet | None = Non
     with torch.no_grad():
         out = model(shape_t, model.zero_pose())
     rest = out.vertices[0].double().numpy()
-    sk = place_skeleton(rest, lms, generic, ik_iterations=ik_iterations, skeleton=skeleton)
+    sk = place_skeleton(rest, lms, generic, ik_iterations=ik_iterations, skeleton=skeleton, model_path=model_path)
     w = skin_weights(model, sk, rest)
     return Rig(sk, rest, np.asarray(model.faces, np.int64), w, lms, model.name, model.shape_to_dict(shape_t))
 

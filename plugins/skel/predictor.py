@@ -156,6 +156,23 @@ SKELETON = ChoiceSetting(
     choices=(("learned", "learned from ANSUR II"), ("rules", "rule-based placement")))
 
 
+def check_learned_model(path: Path) -> str | None:
+    """The validator of the "Learned skeleton model" setting: ``path`` must be weights written
+    by ``intus train skeleton`` (NPZ without pickled objects, for this skeleton vector)."""
+    from intus.engine.skeleton.learned import LearnedSkeleton
+
+    LearnedSkeleton.load(path)
+    return None
+
+
+#: a learned skeleton trained by ``intus train skeleton`` (``--model`` on ``intus predict``)
+LEARNED_MODEL = FileSetting(
+    "model", "Learned skeleton model",
+    help="Weights written by 'intus train skeleton' (learned_skeleton.npz) to use instead of the shipped ones",
+    filter="Learned skeleton (*.npz);;All files (*)", validator=check_learned_model,
+    empty="shipped with Intus (resources/skeleton)")
+
+
 class SkelPredictor:
     """BSM skeleton inside a fitted body (see the module docstring)."""
 
@@ -163,7 +180,7 @@ class SkelPredictor:
     title = "Biomechanical skeleton (SKEL-style BSM in the body)"
     inputs = ("fitted_body",)  # kind body_fit (its old name: also the key callers pass)
     outputs = ("bone_meshes", "joint_centres", "pose")
-    settings = (MODEL_FILE, SKELETON)
+    settings = (MODEL_FILE, SKELETON, LEARNED_MODEL)
 
     def __init__(self, options: Any = None, published_model: str | Path | None = None) -> None:
         self.options = options
@@ -183,15 +200,17 @@ class SkelPredictor:
         """Write a prediction to ``folder`` (see :func:`export_result`)."""
         return export_result(result, folder)
 
-    def rig_for(self, model: Any, shape: Mapping[str, float], skeleton: str = "learned") -> Any:
+    def rig_for(self, model: Any, shape: Mapping[str, float], skeleton: str = "learned",
+                model_path: Any = None) -> Any:
         """The rig of a shape (cached per predictor instance); ``skeleton``: the placement
-        (``"learned"`` or ``"rules"``)."""
+        (``"learned"`` or ``"rules"``); ``model_path``: trained learned-skeleton weights."""
         from intus.engine.skeleton.rig import build_rig
 
-        key = (model.name, tuple(sorted((k, round(float(v), 6)) for k, v in shape.items())), skeleton)
+        key = (model.name, tuple(sorted((k, round(float(v), 6)) for k, v in shape.items())), skeleton,
+               str(model_path) if model_path else None)
         if key not in self._rigs:
             self._rigs.clear()  # one subject at a time
-            self._rigs[key] = build_rig(model, dict(shape), skeleton=skeleton)
+            self._rigs[key] = build_rig(model, dict(shape), skeleton=skeleton, model_path=model_path)
         return self._rigs[key]
 
     def check_settings(self, settings: Mapping[str, Any]) -> None:
@@ -207,7 +226,8 @@ class SkelPredictor:
     def predict(self, inputs: Mapping[str, Any], settings: Mapping[str, Any] | None = None,
                 progress: Progress | None = None, cancel: CancelToken | None = None) -> dict[str, Any]:
         """Settings: ``model_file`` (a published SKEL pickle or ``None``), ``skeleton``
-        (``"learned"``, the default, or ``"rules"``: the Intus skeleton's placement). The older call
+        (``"learned"``, the default, or ``"rules"``: the Intus skeleton's placement), ``model``
+        (learned-skeleton weights from ``intus train skeleton``; ``None``: the shipped ones). The older call
         ``predict(inputs, progress, cancel)`` still works (``inputs["skel_model"]``)."""
         if isinstance(settings, Progress):  # the older predict(inputs, progress, cancel)
             settings, progress, cancel = None, settings, progress
@@ -219,7 +239,8 @@ class SkelPredictor:
         if "fitted_body" not in inputs:
             raise ModelError("the skel predictor needs a fitted body")
         placement = SKELETON.check((settings or {}).get(SKELETON.key) or SKELETON.default)
-        return self._predict_intus(as_fitted_body(inputs["fitted_body"]), progress, cancel, placement)
+        return self._predict_intus(as_fitted_body(inputs["fitted_body"]), progress, cancel, placement,
+                                   (settings or {}).get(LEARNED_MODEL.key))
 
     def _predict_published(self, model_file: Path, inputs: Mapping[str, Any], progress: Progress,
                            cancel: CancelToken) -> dict[str, Any]:
@@ -246,7 +267,7 @@ class SkelPredictor:
         return res
 
     def _predict_intus(self, body: FittedBody, progress: Progress, cancel: CancelToken,
-                       skeleton: str = "learned") -> dict[str, Any]:
+                       skeleton: str = "learned", model_path: Any = None) -> dict[str, Any]:
         from intus.engine.body.model import cpu_fit_mode
         from intus.engine.skeleton.fit import fit_to_mesh
 
@@ -254,7 +275,7 @@ class SkelPredictor:
         progress(0.02, "placing the skeleton in the body")
         cancel.raise_if_cancelled()
         with cpu_fit_mode(1):
-            rig = self.rig_for(model, body.shape, skeleton)
+            rig = self.rig_for(model, body.shape, skeleton, model_path)
             cancel.raise_if_cancelled()
             verts, _ = body_surface(body, model)
             # the rig lives in the model's native placement: bring the surface there (rotation

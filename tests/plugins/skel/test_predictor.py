@@ -108,3 +108,35 @@ def test_bad_inputs_and_cancel(registry):
     with pytest.raises(JobCancelled):
         SkelPredictor().predict({"fitted_body": {"model": "anny", "shape": SHAPE, "vertices": np.zeros((10, 3))}},
                                 Progress(), token)
+
+
+def test_a_trained_learned_skeleton_is_chosen_by_the_model_setting(anny, posed, registry, tmp_path):
+    """``--model`` / the "Learned skeleton model" setting: weights written like
+    ``intus train skeleton``'s (here the shipped model with forearms predicted 10 % longer)
+    place the skeleton; a file that is not such weights is refused, naming it."""
+    from dataclasses import replace
+
+    from intus.engine.errors import IntusError
+    from intus.engine.skeleton.learned import VECTOR, learned_model
+    from intus.plugins.skel.predictor import LEARNED_MODEL
+
+    shipped = learned_model()
+    d = np.zeros(len(VECTOR))
+    d[VECTOR.index("log_forearm")] = np.log(1.1)  # shift the prediction and its PCA centre alike: no clipping
+    path = tmp_path / "learned_skeleton.npz"
+    replace(shipped, intercept=shipped.intercept + d, v_mean=shipped.v_mean + d).save(path)
+    assert LEARNED_MODEL.validate(path) is None
+    pose, verts = posed
+    body = {"model": "anny", "shape": SHAPE, "vertices": verts}
+    base = registry.job("skel", {"fitted_body": body}).run()
+    longer = registry.job("skel", {"fitted_body": body}, {"model": str(path)}).run()
+
+    def forearm(res):
+        j = res["joint_centres"]
+        return float(np.linalg.norm(np.asarray(j["radius_hand_r"]) - np.asarray(j["elbow_r"])))
+
+    assert forearm(longer) / forearm(base) == pytest.approx(1.1, abs=0.02)
+    bad = tmp_path / "not_weights.npz"
+    np.savez(bad, x=np.zeros(3))
+    with pytest.raises(IntusError, match="not_weights"):
+        LEARNED_MODEL.validate(bad)
