@@ -276,6 +276,12 @@ def _train_command(args: argparse.Namespace) -> str:
 
 
 # -- entry point --------------------------------------------------------------------------
+def _output_args(parser: argparse.ArgumentParser, quiet: str = "no progress bar") -> None:
+    """The options every command shares: ``--json`` (one JSON object on stdout) and ``-q``."""
+    parser.add_argument("--json", action="store_true", help="print one JSON object")
+    parser.add_argument("-q", "--quiet", action="store_true", help=quiet)
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="intus", description="Intus: the anatomy inside a body, from its outer shape.")
     p.add_argument("--version", action="version", version=f"intus {_version()}")
@@ -302,8 +308,7 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--seed", type=int, default=0)
     d.add_argument("--analytic", action="store_true",
                    help="the small analytic phantom (seconds, no body model) instead of a phantom subject")
-    d.add_argument("--json", action="store_true")
-    d.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
+    _output_args(d)
     d.set_defaults(func=cmd_demo)
 
     ft = sub.add_parser("fit", help="fit the body model to a DXA scan, an MRI volume or a surface mesh")
@@ -311,8 +316,7 @@ def build_parser() -> argparse.ArgumentParser:
     ft.add_argument("--out", required=True, help="folder for the fit (parameters, mesh, metrics)")
     ft.add_argument("--kind", choices=("dxa", "mri", "mesh"), help="which fit (default: by input)")
     ft.add_argument("--spacing", type=float, nargs=2, metavar=("ROW_MM", "COL_MM"), help=SPACING_HELP)
-    ft.add_argument("--json", action="store_true")
-    ft.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
+    _output_args(ft)
     ft.set_defaults(func=cmd_fit)
 
     pr = sub.add_parser("predict", help="run a predictor (e.g. skel) on a fitted body")
@@ -327,8 +331,7 @@ def build_parser() -> argparse.ArgumentParser:
                     "(e.g. written by 'intus train NAME') for a predictor that declares a 'model' setting")
     pr.add_argument("--skeleton", choices=("learned", "rules"), help="the same as --setting skeleton=...: for "
                     "skel, the skeleton learned from ANSUR II (default) or the rule-based placement")
-    pr.add_argument("--json", action="store_true")
-    pr.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
+    _output_args(pr)
     pr.set_defaults(func=cmd_predict)
 
     ph = sub.add_parser("phantom", help="generate anatomical phantoms (body, skeleton, tissues, MRI, DXA)")
@@ -336,8 +339,7 @@ def build_parser() -> argparse.ArgumentParser:
     ph.add_argument("--seed", type=int, default=0)
     ph.add_argument("--sex", choices=("female", "male"), help="default: drawn 50/50")
     ph.add_argument("--count", type=int, default=1, help="number of subjects")
-    ph.add_argument("--json", action="store_true")
-    ph.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
+    _output_args(ph)
     ph.set_defaults(func=cmd_phantom)
 
     sg = sub.add_parser("segment", help="segment a DXA scan or an MRI volume into a label map")
@@ -351,8 +353,7 @@ def build_parser() -> argparse.ArgumentParser:
                     help="DICOM-SEG: replace the patient name, ID and accession number copied from the "
                          "source by pseudonyms (the same within a run, or across runs that set "
                          "INTUS_DEIDENTIFY_SALT) and drop the birth date")
-    sg.add_argument("--json", action="store_true")
-    sg.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
+    _output_args(sg)
     sg.set_defaults(func=cmd_segment)
 
     bt = sub.add_parser("batch", help="run steps (segment, fit, predict:NAME) over a cohort on Dask")
@@ -368,8 +369,7 @@ def build_parser() -> argparse.ArgumentParser:
     bt.add_argument("--resume", action="store_true", help="skip the steps that are complete and valid")
     bt.add_argument("--param", action="append", metavar="STEP.KEY=VALUE",
                     help="a step's setting, e.g. fit.stage2_iterations=60 or segment.method=dxa-osso (repeatable)")
-    bt.add_argument("--json", action="store_true")
-    bt.add_argument("-q", "--quiet", action="store_true", help="no progress on stderr")
+    _output_args(bt, quiet="no progress on stderr")
     bt.set_defaults(func=cmd_batch)
 
     tr = sub.add_parser("train", help="train a model (e.g. skeleton) and write it with its model card")
@@ -381,8 +381,7 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--threads", type=int, default=1, help="torch threads (results are deterministic per count)")
     tr.add_argument("--option", action="append", metavar="KEY=VALUE",
                     help="a trainer option, e.g. subjects=60 (repeatable)")
-    tr.add_argument("--json", action="store_true")
-    tr.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
+    _output_args(tr)
     tr.set_defaults(func=cmd_train)
 
     rp = sub.add_parser("report", help="write a study's report (PDF, optionally HTML): numbers, figures, provenance")
@@ -394,8 +393,7 @@ def build_parser() -> argparse.ArgumentParser:
                     help="include the name, patient ID and birth date from the source DICOM (default: de-identified)")
     rp.add_argument("--skeleton", action="append", metavar="DIR",
                     help="a skeleton prediction folder (intus predict skel ... --out DIR) to report (repeatable)")
-    rp.add_argument("--json", action="store_true")
-    rp.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
+    _output_args(rp)
     rp.set_defaults(func=cmd_report)
     return p
 

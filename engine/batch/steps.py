@@ -212,6 +212,8 @@ def _flat_numbers(d: Mapping[str, Any], prefix: str, skip: Sequence[str] = ()) -
 
 
 def _slug(name: str) -> str:
+    """A metric-column key: lower case, ``_`` for anything not alphanumeric (``"Left arm"`` ->
+    ``left_arm``). Not :func:`engine.manifest.slug`, which names files and keeps case."""
     return "".join(c if c.isalnum() else "_" for c in name.lower()).strip("_")
 
 

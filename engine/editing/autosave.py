@@ -30,6 +30,7 @@ from ..atomic import write_with
 from ..errors import InputError
 from ..geometry import Geometry
 from ..labels import LabelMap, LabelTable
+from ..manifest import json_default, slug
 from .undo import Box
 
 SUFFIX = ".intus-recovery"
@@ -64,16 +65,17 @@ class RecoveryInfo:
 
 
 def _slug(name: str) -> str:
-    s = "".join(c if c.isalnum() or c in "-_" else "_" for c in name.strip())
-    return s[:40] or "labels"
+    """A short file-name part for the recovery file (the study's :func:`~engine.manifest.slug`, capped)."""
+    return slug(name)[:40] if name.strip() else "labels"
 
 
 def _json_default(o: Any) -> Any:
-    if isinstance(o, np.generic):
-        return o.item()
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    return str(o)
+    """The study's JSON default, and ``str`` for anything else: a recovery file must always
+    be written, whatever a provenance holds."""
+    try:
+        return json_default(o)
+    except TypeError:
+        return str(o)
 
 
 class Autosaver:

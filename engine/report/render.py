@@ -9,7 +9,7 @@ import base64
 import io
 from pathlib import Path
 
-from ..atomic import write_bytes_atomic, write_text_atomic
+from ..atomic import write_bytes_atomic
 from ..errors import InputError
 from .model import Report
 
@@ -46,14 +46,19 @@ def html_text(report: Report) -> str:
     return env.from_string(_HTML).render(r=report, b64=lambda b: base64.b64encode(b).decode("ascii"))
 
 
-def write_html(report: Report, path: str | Path) -> Path:
+def _write_report(path: str | Path, data: bytes) -> Path:
+    """Write the report's bytes atomically; an OS error becomes an InputError naming ``path``."""
     path = Path(path)
-    text = html_text(report)
     try:
-        write_text_atomic(path, text)
+        write_bytes_atomic(path, data)
     except OSError as exc:
         raise InputError(f"cannot write the report ({exc.strerror or exc})", path) from exc
     return path
+
+
+def write_html(report: Report, path: str | Path) -> Path:
+    """Write the report as one self-contained HTML file (figures inlined)."""
+    return _write_report(path, html_text(report).encode("utf-8"))
 
 
 def pdf_bytes(report: Report) -> bytes:
@@ -118,10 +123,5 @@ def pdf_bytes(report: Report) -> bytes:
 
 
 def write_pdf(report: Report, path: str | Path) -> Path:
-    path = Path(path)
-    data = pdf_bytes(report)
-    try:
-        write_bytes_atomic(path, data)
-    except OSError as exc:
-        raise InputError(f"cannot write the report ({exc.strerror or exc})", path) from exc
-    return path
+    """Write the report as a PDF."""
+    return _write_report(path, pdf_bytes(report))
