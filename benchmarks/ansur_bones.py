@@ -6,11 +6,13 @@ For each subject of the held-out half of ANSUR II (6,068 US Army adults, shipped
 nimblephysics; split by subject id parity: the odd ids held out, ``--subjects`` of them drawn
 at random, sexes in their ANSUR proportions; the learned skeleton was trained on even ids):
 
-1. **Body fit to external measurements only** (:mod:`engine.skeleton.ansur`): stature, weight,
-   chest, waist and buttock circumferences -- no bony landmark heights or lengths. The Anny
-   phenotype (muscle, weight, height, proportions; gender from the recorded sex, age an adult
-   30 years) by least squares on a cubic surrogate of Anny's measurements (``--samples``
-   Sobol samples per sex, cached in ``$INTUS_CACHE_DIR/ansur``), then the real Anny body.
+1. **Body fit to external measurements only** (:func:`engine.skeleton.ansur.fit_body`):
+   stature, weight, chest, waist and buttock circumferences -- no bony landmark heights or
+   lengths. The Anny phenotype (muscle, weight, height, proportions; gender from the recorded
+   sex, age an adult 30 years) by least squares on a cubic surrogate of Anny's measurements
+   (``--samples`` Sobol samples per sex, cached in ``$INTUS_CACHE_DIR/ansur``), then
+   Gauss-Newton steps on the real Anny body with its bust, waist and hip changes until every
+   measurement is within tolerance (residuals printed before and after).
 2. **Intus, learned** (the default of :func:`engine.skeleton.placement.place_skeleton`): the
    rule-based skeleton corrected by the regressor learned from the training half
    (:mod:`engine.skeleton.learned`), its raw bony measurements (no calibration here):
@@ -29,6 +31,7 @@ quantity, the mean signed errors, the correlations, the body-fit residuals and t
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 import time
 from pathlib import Path
@@ -52,23 +55,191 @@ def rig_joint_measures(model, joints: np.ndarray) -> dict[str, float]:
             "bicristal": float(np.linalg.norm(j["upperleg01.L"] - j["upperleg01.R"]))}
 
 
+#: ANSUR II outside measurements of the second row ("more inputs"; mm)
+RICH = ("sittingheight", "crotchheight", "hipbreadth", "bideltoidbreadth", "sleevelengthspinewrist",
+        "thighcircumference", "shouldercircumference")
+#: ridge strengths tried for the second row's learned regressor
+RICH_ALPHAS = (1e-3, 1e-2, 3e-2, 0.1, 0.3, 1.0, 3.0, 10.0)
+
+
+def load_rich_model(cache: Path, train_rows: dict, fit, features):
+    """The second row's learned regressor: ridge (strength per vector component by 5-fold CV
+    on the linearised measurements) from the body features of the training subjects' fitted
+    bodies (saved by ``intus train skeleton`` in the cache) and their :data:`RICH`
+    measurements to the skeleton vector; None when no saved training set matches."""
+    files = sorted(cache.glob("training_set_n*_s0.npz"), key=lambda f: int(f.name.split("_n")[1].split("_")[0]))
+    if not files:
+        print("no saved training set: run 'intus train skeleton' first (second row left out)")
+        return None
+    z = np.load(files[-1], allow_pickle=False)
+    if tuple(str(f) for f in z["features"]) != tuple(features):
+        print(f"{files[-1].name} has other features (second row left out)")
+        return None
+    x = np.c_[z["x"], [[float(train_rows[int(i)][k]) for k in RICH] for i in z["ids"]]]
+    v, truth, m_rules = z["v"], z["truth"], z["m_rules"]
+    fold = np.random.default_rng(0).permutation(np.arange(len(x)) % 5)
+    errs = []
+    for a in RICH_ALPHAS:
+        vp = np.empty_like(v)
+        for f in range(5):
+            vp[fold == f] = fit(x[fold != f], v[fold != f], a).predict(x[fold == f])
+        errs.append(np.abs(m_rules * np.exp(vp) - truth).mean(0))
+    alpha = np.array([RICH_ALPHAS[i] for i in np.argmin(errs, 0)])
+    print(f"second row: learned regressor on {len(x)} training bodies + {len(RICH)} more inputs, alpha {alpha}")
+    return fit(x, v, alpha)
+
+
+def bodies_path(samples: int, seed: int) -> Path:
+    from intus.engine.paths import cache_dir
+
+    return cache_dir() / "ansur" / f"bodies_fit_n{samples}_s{seed}.npz"
+
+
+def load_bodies(samples: int, seed: int) -> dict:
+    """Held-out subjects' fitted bodies saved by ``--bodies-only`` (id -> (BodyFit without the
+    surface, seconds the fit took)), or {} when none match the body fit's settings."""
+    from intus.engine.skeleton.ansur import FREE, LOCAL, TOLERANCE, BodyFit
+
+    f = bodies_path(samples, seed)
+    if not f.is_file():
+        return {}
+    z = np.load(f, allow_pickle=False)
+    if str(z["settings"]) != repr((LOCAL, TOLERANCE)):
+        return {}
+    nx, nl, ni = len(FREE), len(LOCAL), 5
+    out = {}
+    for i, b in zip(z["ids"], z["body"]):
+        out[int(i)] = (BodyFit(b[:nx], b[nx:nx + nl], {}, b[nx + nl:nx + nl + ni], b[nx + nl + ni:nx + nl + 2 * ni],
+                               None, None, int(b[-3]), bool(b[-2])), float(b[-1]))
+    return out
+
+
+def save_bodies(samples: int, seed: int, ids: list, body: list) -> None:
+    import io
+
+    from intus.engine.atomic import write_bytes_atomic
+    from intus.engine.skeleton.ansur import LOCAL, TOLERANCE
+
+    old = load_bodies(samples, seed)
+    keep = [(i, b) for i, b in zip(ids, body)]
+    f = bodies_path(samples, seed)
+    if old:
+        z = np.load(f, allow_pickle=False)
+        have = set(ids)
+        keep += [(int(i), b) for i, b in zip(z["ids"], z["body"]) if int(i) not in have]
+    buf = io.BytesIO()
+    np.savez(buf, ids=np.array([k[0] for k in keep]), body=np.array([k[1] for k in keep]),
+             settings=np.array(repr((LOCAL, TOLERANCE))))
+    f.parent.mkdir(parents=True, exist_ok=True)
+    write_bytes_atomic(f, buf.getvalue())
+
+
+def evaluate_subjects(job: tuple) -> dict[str, list]:
+    """Fit, place and measure held-out subjects (one worker's share; see the module docstring)."""
+    import os
+
+    os.environ.setdefault("INTUS_ANNY_CACHE_DIR", str(Path.home() / ".cache" / "intus" / "anny"))
+    from intus.engine.body.model import cpu_fit_mode
+    from intus.engine.paths import cache_dir
+    from intus.engine.skeleton.ansur import QUANTITIES, ansur_inputs, fit_body, fit_model, surrogate
+    from intus.engine.skeleton.landmarks import anny_landmarks
+    from intus.engine.skeleton.learned import apply_vector, body_features, learned_model, learned_skeleton
+    from intus.engine.skeleton.placement import generic_skeleton, place_skeleton
+    from intus.engine.skeleton.shape import HEIGHTS, bony_heights_mm
+
+    import torch
+
+    subset, samples, seed, rich, bodies_only, model_path, other_path = job
+    model, lms, g = fit_model(), anny_landmarks(), generic_skeleton()
+    learned = None if bodies_only else learned_model(model_path)
+    other = learned_model(other_path) if other_path and not bodies_only else None
+    cached = load_bodies(samples, seed)
+    out: dict[str, list] = {k: [] for k in ("pl", "pr", "pg", "fr", "fr0", "prich", "t_rules", "t_learned", "t_body",
+                                            "n_eval", "conv", "c_learned", "ids", "body", "pother", "wrist")}
+    t1 = time.perf_counter()
+    with cpu_fit_mode(1):
+        surs = {s: surrogate(model, s, samples, seed, cache_dir() / "ansur", 3) for s in "MF"}
+        for i, r in enumerate(subset):
+            tz = time.perf_counter()
+            if r["id"] in cached:  # fitted before (--bodies-only): the same body, rebuilt
+                body, dt = cached[r["id"]]
+                with torch.no_grad():
+                    o = model(model.shape_from_dict(body.phenotype(r["sex"])), model.zero_pose())
+                body.vertices, body.joints = o.vertices[0].double().numpy(), o.joints[0].double().numpy()
+            else:
+                body = fit_body(model, surs[r["sex"]], r["sex"], ansur_inputs(r))
+                dt = time.perf_counter() - tz
+            out["t_body"].append(dt)
+            out["ids"].append(r["id"])
+            out["body"].append(np.r_[body.x, body.local, body.start_residual, body.residual, body.evaluations,
+                                     float(body.converged), dt])
+            verts, joints = body.vertices, body.joints
+            out["fr"].append(body.residual)
+            out["fr0"].append(body.start_residual)
+            out["n_eval"].append(body.evaluations)
+            out["conv"].append(body.converged)
+            if bodies_only:
+                if (i + 1) % 10 == 0 or i + 1 == len(subset):  # saved as it goes: a stopped run keeps its bodies
+                    save_bodies(samples, seed, out["ids"], out["body"])
+                continue
+            ta, ca = time.perf_counter(), time.process_time()
+            rules = place_skeleton(verts, lms, g, skeleton="rules")
+            tb = time.perf_counter()
+            sk = learned_skeleton(rules, verts, lms.as_dict(verts), learned)  # = place_skeleton's default
+            tc, cc = time.perf_counter(), time.process_time()
+            out["t_rules"].append(tb - ta)
+            out["t_learned"].append(tc - ta)
+            out["c_learned"].append(cc - ca)
+            floor = float(verts[:, 2].min())
+            m_r, m_l = rules.measurements_mm(), sk.measurements_mm()
+            out["pr"].append([m_r[k] for k in QUANTITIES] + list(bony_heights_mm(rules, floor).values()))
+            out["pl"].append([m_l[k] for k in QUANTITIES] + list(bony_heights_mm(sk, floor).values()))
+            rm = rig_joint_measures(model, joints)
+            out["pg"].append([rm[k] for k in QUANTITIES] + [np.nan] * len(HEIGHTS))
+            skin = lms.as_dict(verts)
+            axis = skin["radial_styloid.R"] - skin["humeral_epicondyle_lat.R"]
+            axis = axis / np.linalg.norm(axis)
+            wj = joints[model.joint_names.index("wrist.R")]
+            out["wrist"].append([float((s_.world.apply_np(s_.bony_points()["radial_styloid_r"]) - ref) @ axis)
+                                 for ref in (skin["radial_styloid.R"], wj) for s_ in (rules, sk)])
+            if other is not None:
+                sk_o = learned_skeleton(rules, verts, lms.as_dict(verts), other)
+                m_o = sk_o.measurements_mm()
+                out["pother"].append([m_o[k] for k in QUANTITIES] + list(bony_heights_mm(sk_o, floor).values()))
+            if rich is not None:
+                x_r = np.r_[body_features(verts, lms.as_dict(verts), rules), [float(r[k]) for k in RICH]]
+                sk_r = apply_vector(rules, rich.predict(x_r), False)
+                m_x = sk_r.measurements_mm()
+                out["prich"].append([m_x[k] for k in QUANTITIES] + list(bony_heights_mm(sk_r, floor).values()))
+            if (i + 1) % 25 == 0:
+                print(f"  {i + 1}/{len(subset)} subjects of a worker ({time.perf_counter() - t1:.0f} s)", flush=True)
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--subjects", type=int, default=500)
     ap.add_argument("--samples", type=int, default=256, help="surrogate samples per sex")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--workers", type=int, default=1, help="processes for the per-subject fits")
+    ap.add_argument("--model", default=None, help="learned skeleton weights (default: the shipped ones)")
+    ap.add_argument("--other-model", default=None, help="another learned skeleton, shown as an extra row")
+    ap.add_argument("--cached-only", action="store_true",
+                    help="evaluate only the subjects whose bodies a --bodies-only run saved")
+    ap.add_argument("--bodies-only", action="store_true",
+                    help="only fit the subjects' bodies and save them (in the cache) for a later run")
     args = ap.parse_args(argv)
     import os
 
     os.environ.setdefault("INTUS_ANNY_CACHE_DIR", str(Path.home() / ".cache" / "intus" / "anny"))
-    from intus.engine.body.anny_model import anny_model
     from intus.engine.body.model import cpu_fit_mode
     from intus.engine.paths import cache_dir
-    from intus.engine.skeleton.ansur import (INPUTS, QUANTITIES, ansur_inputs, ansur_truth, body_measurements,
-                                             fit_phenotype, load_ansur, phenotype, poly_features, split, surrogate)
+    from intus.engine.skeleton.ansur import (INPUTS, QUANTITIES, ansur_inputs, ansur_truth, fit_body, fit_model,
+                                             load_ansur, poly_features, split, surrogate)
     from intus.engine.skeleton.landmarks import anny_landmarks
-    from intus.engine.skeleton.learned import MODEL_PATH, learned_model, learned_skeleton
+    from intus.engine.skeleton.learned import FEATURES, MODEL_PATH, _fit
     from intus.engine.skeleton.placement import generic_skeleton, place_skeleton
+    from intus.engine.skeleton.shape import HEIGHTS
 
     t_start = time.perf_counter()
     rows = load_ansur()
@@ -76,25 +247,34 @@ def main(argv: list[str] | None = None) -> int:
     rng = np.random.default_rng(args.seed)
     pick = rng.choice(len(test), size=min(args.subjects, len(test)), replace=False)
     subset = [test[i] for i in sorted(pick)]
+    # a random order (both sexes mixed), so that the bodies fitted by a stopped --bodies-only run are a
+    # random sample of the subset; --cached-only evaluates those
+    subset = [subset[i] for i in np.random.default_rng(args.seed + 1).permutation(len(subset))]
+    if args.cached_only and not args.bodies_only:
+        have = load_bodies(args.samples, args.seed)
+        subset = [r for r in subset if r["id"] in have]
     n_m, n_f = sum(r["sex"] == "M" for r in subset), sum(r["sex"] == "F" for r in subset)
     print(f"ANSUR II: {len(rows)} subjects; regression trained on {len(train)} (even ids); "
           f"evaluated on {len(subset)} of the {len(test)} held out (odd ids; {n_m} M, {n_f} F)")
 
-    def design(rs: list[dict]) -> np.ndarray:
-        x = np.array([[ansur_inputs(r)[k] for k in INPUTS] + [1.0 if r["sex"] == "F" else 0.0] for r in rs])
+    def design(rs: list[dict], extra: tuple[str, ...] = ()) -> np.ndarray:
+        x = np.array([[ansur_inputs(r)[k] for k in INPUTS] + [1.0 if r["sex"] == "F" else 0.0]
+                      + [float(r[k]) for k in extra] for r in rs])
         return np.c_[np.ones(len(x)), x]
 
-    y_train = np.array([[ansur_truth(r)[k] for k in QUANTITIES] for r in train])
-    beta = np.linalg.lstsq(design(train), y_train, rcond=None)[0]
-    truth = np.array([[ansur_truth(r)[k] for k in QUANTITIES] for r in subset])
-    pred_lin = design(subset) @ beta
+    def all_truth(rs: list[dict]) -> np.ndarray:
+        return np.array([[ansur_truth(r)[k] for k in QUANTITIES] + [float(r[h]) for h in HEIGHTS] for r in rs])
 
-    model = anny_model()
+    y_train = all_truth(train)
+    truth = all_truth(subset)
+    pred_lin = design(subset) @ np.linalg.lstsq(design(train), y_train, rcond=None)[0]
+    pred_lin_rich = design(subset, RICH) @ np.linalg.lstsq(design(train, RICH), y_train, rcond=None)[0]
+    rich = load_rich_model(Path(os.environ.get("RICH_DIR", cache_dir() / "ansur")), {r["id"]: r for r in train}, _fit, FEATURES)
+
+    model = fit_model()
     lms = anny_landmarks()
     g = generic_skeleton()
-    learned = learned_model()
     cache = cache_dir() / "ansur"
-    pl, pr, pg, fr, t_rules, t_learned = [], [], [], [], [], []
     with cpu_fit_mode(1):
         t0 = time.perf_counter()
         surs = {s: surrogate(model, s, args.samples, args.seed, cache, 3, log=print) for s in "MF"}
@@ -103,59 +283,117 @@ def main(argv: list[str] | None = None) -> int:
             ok = np.isfinite(sur["y"]).all(1)
             rms = np.sqrt(((poly_features(sur["x"][ok]) @ sur["coef"] - sur["y"][ok]) ** 2).mean(0))
             print(f"  surrogate {sex}: in-sample rms " + ", ".join(f"{k} {v:.1f}" for k, v in zip(INPUTS, rms)))
-        t1 = time.perf_counter()
-        for i, r in enumerate(subset):
-            target = ansur_inputs(r)
-            x = fit_phenotype(surs[r["sex"]], target)
-            meas, verts, joints = body_measurements(model, phenotype(r["sex"], x))
-            fr.append([meas[k] - target[k] for k in INPUTS])
-            ta = time.perf_counter()
-            rules = place_skeleton(verts, lms, g, skeleton="rules")
-            tb = time.perf_counter()
-            sk = learned_skeleton(rules, verts, lms.as_dict(verts), learned)  # = place_skeleton's default
-            tc = time.perf_counter()
-            t_rules.append(tb - ta)
-            t_learned.append(tc - ta)
-            m_r, m_l = rules.measurements_mm(), sk.measurements_mm()
-            pr.append([m_r[k] for k in QUANTITIES])
-            pl.append([m_l[k] for k in QUANTITIES])
-            rm = rig_joint_measures(model, joints)
-            pg.append([rm[k] for k in QUANTITIES])
-            if (i + 1) % 25 == 0:
-                print(f"  {i + 1}/{len(subset)} subjects ({time.perf_counter() - t1:.0f} s)", flush=True)
-    pred_learned, pred_rules, pred_rig, fit_res = map(np.array, (pl, pr, pg, fr))
+    bounds = np.linspace(0, len(subset), args.workers + 1).round().astype(int)
+    jobs = [(subset[a:b], args.samples, args.seed, rich, args.bodies_only, args.model, args.other_model)
+            for a, b in zip(bounds[:-1], bounds[1:])]
+    if args.workers > 1:
+        import multiprocessing as mp
+        from concurrent.futures import ProcessPoolExecutor
+
+        with ProcessPoolExecutor(args.workers, mp_context=mp.get_context("spawn")) as ex:
+            parts = list(ex.map(evaluate_subjects, jobs))
+    else:
+        parts = [evaluate_subjects(j) for j in jobs]
+    res = {k: [x for p in parts for x in p[k]] for k in parts[0]}
+    save_bodies(args.samples, args.seed, res["ids"], res["body"])
+    if args.bodies_only:
+        print(f"{len(res['ids'])} fitted bodies saved in {bodies_path(args.samples, args.seed)}")
+        return 0
+    pl, pr, pg, fr, fr0, prich = (res[k] for k in ("pl", "pr", "pg", "fr", "fr0", "prich"))
+    t_rules, t_learned, t_body, n_eval, conv = (res[k] for k in ("t_rules", "t_learned", "t_body", "n_eval", "conv"))
+    # placement time of the default (learned) skeleton, on its own (no benchmark worker beside it)
+    quiet, quiet_cpu = [], []
+    with cpu_fit_mode(1):
+        for r in subset[:10]:
+            body = fit_body(model, surs[r["sex"]], r["sex"], ansur_inputs(r))
+            ta, ca = time.perf_counter(), time.process_time()
+            place_skeleton(body.vertices, lms, g, model_path=args.model)
+            quiet.append(time.perf_counter() - ta)
+            quiet_cpu.append(time.process_time() - ca)
+    pred_learned, pred_rules, pred_rig, fit_res, fit_res0 = map(np.array, (pl, pr, pg, fr, fr0))
+    names = list(QUANTITIES) + list(HEIGHTS)
     mae = lambda p: np.abs(p - truth).mean(0)  # noqa: E731
     bias = lambda p: (p - truth).mean(0)  # noqa: E731
-    corr = lambda p: [float(np.corrcoef(p[:, k], truth[:, k])[0, 1]) for k in range(len(QUANTITIES))]  # noqa: E731
+    corr = lambda p: [float(np.corrcoef(p[:, k], truth[:, k])[0, 1]) for k in range(len(names))]  # noqa: E731
     methods = [("Intus, learned", pred_learned), ("Intus, rules", pred_rules),
                ("linear regression", pred_lin), ("Anny rig joints", pred_rig)]
+    if args.other_model:
+        methods += [("learned, other model", np.array(res["pother"]))]
+    if rich is not None:
+        methods += [("learned + more inputs", np.array(prich)), ("regression + more inputs", pred_lin_rich)]
     print()
-    print("Body fit to external measurements (mean absolute residual): "
-          + ", ".join(f"{k} {v:.1f}" for k, v in zip(INPUTS, np.nanmean(np.abs(fit_res), 0))))
+    print("Body fit to external measurements, mean absolute residual (mm; kg), surrogate start -> exact steps: "
+          + ", ".join(f"{k} {a:.1f} -> {b:.1f}" for k, a, b in zip(INPUTS, np.nanmean(np.abs(fit_res0), 0),
+                                                                   np.nanmean(np.abs(fit_res), 0))))
+    print(f"  within tolerance for {np.mean(conv):.0%} of the subjects; {np.mean(n_eval):.1f} body evaluations, "
+          f"{np.mean(t_body):.2f} s per subject")
     print()
-    print(f"{'MAE (mm)':<18s}" + "".join(f"{q:>11s}" for q in QUANTITIES))
+    short = {"trochanterionheight": "troch_h", "lateralfemoralepicondyleheight": "femepi_h", "tibialheight": "tibiale_h",
+             "lateralmalleolusheight": "malleol_h", "iliocristaleheight": "iliocr_h", "acromialheight": "acrom_h"}
+    heads = [short.get(q, q) for q in names]
+    print(f"{'MAE (mm)':<25s}" + "".join(f"{q:>11s}" for q in heads))
     for name, p in methods:
-        print(f"{name:<18s}" + "".join(f"{v:11.1f}" for v in mae(p)))
-    for name, p in methods[:3]:
-        print(f"{'bias ' + name:<18s}" + "".join(f"{v:11.1f}" for v in bias(p)))
-    print(f"{'ratio learned/lin':<18s}" + "".join(f"{v:11.2f}" for v in mae(pred_learned) / mae(pred_lin)))
-    print(f"{'ANSUR mean':<18s}" + "".join(f"{v:11.1f}" for v in truth.mean(0)))
-    print(f"{'ANSUR s.d.':<18s}" + "".join(f"{v:11.1f}" for v in truth.std(0)))
+        print(f"{name:<25s}" + "".join(f"{v:11.1f}" for v in mae(p)))
+    for name, p in methods:
+        if name != "Anny rig joints":
+            print(f"{'bias ' + name:<25s}" + "".join(f"{v:11.1f}" for v in bias(p)))
+    print(f"{'ratio learned/lin':<25s}" + "".join(f"{v:11.2f}" for v in mae(pred_learned) / mae(pred_lin)))
+    if rich is not None:
+        print(f"{'ratio (more inputs)':<25s}" + "".join(f"{v:11.2f}" for v in mae(np.array(prich)) / mae(pred_lin_rich)))
+    print(f"{'ANSUR mean':<25s}" + "".join(f"{v:11.1f}" for v in truth.mean(0)))
+    print(f"{'ANSUR s.d.':<25s}" + "".join(f"{v:11.1f}" for v in truth.std(0)))
     total = time.perf_counter() - t_start
+    w = np.array(res["wrist"])
+    print("bony radial styloid beyond the skin styloid along the forearm (mm; rules / learned): mean "
+          f"{w[:, 0].mean():.1f} / {w[:, 1].mean():.1f}, 95th percentile {np.percentile(w[:, 0], 95):.1f} / "
+          f"{np.percentile(w[:, 1], 95):.1f}, max {w[:, 0].max():.1f} / {w[:, 1].max():.1f}; beyond Anny's wrist "
+          f"joint: mean {w[:, 2].mean():.1f} / {w[:, 3].mean():.1f}, max {w[:, 2].max():.1f} / {w[:, 3].max():.1f}")
     print(f"\nsurrogate {t_sur:.0f} s; placement per subject: rules {np.mean(t_rules):.3f} s, learned "
-          f"{np.mean(t_learned):.3f} s (rules + correction); total {total:.0f} s")
+          f"{np.mean(t_learned):.3f} s (rules + correction; median {np.median(t_learned):.3f} s; alone "
+          f"{np.mean(quiet):.3f} s); CPU time {np.mean(res['c_learned']):.3f} s (alone {np.mean(quiet_cpu):.3f} s); "
+          f"total {total:.0f} s")
+    fl = lambda d: {name: dict(zip(names, [None if not np.isfinite(x) else float(x) for x in f(p)]))  # noqa: E731
+                    for name, p in methods for f in [d]}
     numbers = {
         "subjects": len(subset), "men": int(n_m), "women": int(n_f),
         "split": "held out: odd ANSUR II subject ids; learned model and linear regression trained on even ids",
-        "regression_training_subjects": len(train), "learned_model": str(MODEL_PATH.name),
-        "quantities": list(QUANTITIES),
-        "mae_mm": {name: dict(zip(QUANTITIES, map(float, mae(p)))) for name, p in methods},
-        "bias_mm": {name: dict(zip(QUANTITIES, map(float, bias(p)))) for name, p in methods},
-        "correlation": {name: dict(zip(QUANTITIES, corr(p))) for name, p in methods},
+        "regression_training_subjects": len(train), "learned_model": str(args.model or MODEL_PATH.name),
+        "learned_model_meta": json.loads(str(np.load(args.model or MODEL_PATH, allow_pickle=False)["meta"])),
+        "other_model": args.other_model,
+        "quantities": names,
+        "heights": "bony landmark heights above the fitted body's lowest vertex (ANSUR: standing, from the floor); "
+                   "the Anny rig has no such landmarks (null)",
+        "more_inputs": list(RICH) if rich is not None else None,
+        "more_inputs_note": "second row: the same fitted body (five outside measurements); the extra ANSUR outside "
+                            "measurements are given to the learned regressor (beside the body features, ridge "
+                            "trained on the same training subjects' bodies) and to the regression; the body itself "
+                            "is not refitted to them",
+        "mae_mm": fl(mae), "bias_mm": fl(bias), "correlation": fl(lambda p: np.array(corr(p))),
         "body_fit_mean_abs_residual": dict(zip(INPUTS, map(float, np.nanmean(np.abs(fit_res), 0)))),
-        "ansur_mean_mm": dict(zip(QUANTITIES, map(float, truth.mean(0)))),
-        "ansur_sd_mm": dict(zip(QUANTITIES, map(float, truth.std(0)))),
+        "body_fit_median_abs_residual": dict(zip(INPUTS, map(float, np.nanmedian(np.abs(fit_res), 0)))),
+        "body_fit_surrogate_start_mean_abs_residual": dict(zip(INPUTS, map(float, np.nanmean(np.abs(fit_res0), 0)))),
+        "body_fit_within_tolerance": float(np.mean(conv)), "body_fit_evaluations_mean": float(np.mean(n_eval)),
+        "body_fit_s_mean": float(np.mean(t_body)),
+        "ansur_mean_mm": dict(zip(names, map(float, truth.mean(0)))),
+        "ansur_sd_mm": dict(zip(names, map(float, truth.std(0)))),
         "placement_rules_s_mean": float(np.mean(t_rules)), "placement_learned_s_mean": float(np.mean(t_learned)),
+        "placement_learned_s_median": float(np.median(t_learned)),
+        "wrist_beyond_skin_styloid_mm": {
+            "what": "bony radial styloid beyond the skin's radial styloid landmark along the skin forearm "
+                    "(lateral epicondyle -> styloid), right arm; > 0: into the hand",
+            **{name: {"mean": float(np.mean(w)), "p95": float(np.percentile(w, 95)), "max": float(np.max(w))}
+               for name, w in zip(("rules", "learned"), np.array(res["wrist"])[:, :2].T)}},
+        "wrist_beyond_anny_wrist_joint_mm": {
+            "what": "the same, beyond Anny's own wrist joint (rig bone head 'wrist.R' of the fitted body)",
+            **{name: {"mean": float(np.mean(w)), "p95": float(np.percentile(w, 95)), "max": float(np.max(w))}
+               for name, w in zip(("rules", "learned"), np.array(res["wrist"])[:, 2:].T)}},
+        "placement_learned_s_alone_mean": float(np.mean(quiet)),
+        "placement_learned_cpu_s_alone_mean": float(np.mean(quiet_cpu)),
+        "placement_learned_cpu_s_mean": float(np.mean(res["c_learned"])),
+        "placement_note": "rules + learned correction per subject inside the benchmark workers (machine shared by "
+                          "other jobs); 'alone': place_skeleton (default, learned) timed in the main process "
+                          "after the workers, 10 subjects; cpu: process CPU time (1 torch thread), what the placement costs "
+                          "without other jobs on the cores",
         "surrogate_s": float(t_sur), "total_s": float(total),
     }
     write_result("ansur_bones", numbers, settings=vars(args))

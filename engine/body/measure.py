@@ -153,6 +153,18 @@ def hull_perimeter(points2d: NDArray) -> float:
         return 0.0
 
 
+def band_tape(vertices: ArrayLike, level_mm: float, centre: ArrayLike, half_width_mm: float,
+              band_mm: float = 8.0) -> float:
+    """Horizontal tape (mm) of a surface given by its vertices only (no faces; world LPS mm,
+    +z up): the perimeter of the convex hull, in the x-y plane, of the vertices within
+    ``band_mm`` of height ``level_mm`` and within ``half_width_mm`` of ``centre`` along x
+    (left-right; what keeps hanging arms out of a torso girth). 0 when too few vertices."""
+    v = np.asarray(vertices, float)
+    c = np.asarray(centre, float)
+    sel = (np.abs(v[:, 2] - level_mm) < band_mm) & (np.abs(v[:, 0] - c[0]) < half_width_mm)
+    return hull_perimeter(v[sel, :2]) if np.count_nonzero(sel) >= 3 else 0.0
+
+
 @dataclass
 class Section:
     """One plane-section loop: ``tape`` = convex-hull perimeter, ``contour`` = loop length (mm)."""

@@ -16,8 +16,9 @@ model stores a PCA basis of the training subjects' vectors (OSSO's skeleton PCA)
 
 **Regressor** (:class:`LearnedSkeleton`): ridge regression, its strength chosen per vector
 component by K-fold cross-validation, from body features (:func:`body_features`: stature,
-skin-landmark heights, lengths and skeletal breadths, trunk depths and the rule skeleton's own
-measurements, all measured on the rest surface, mm) to the vector, the prediction clipped in
+skin-landmark heights, lengths and skeletal breadths, trunk depths, torso tapes (chest, waist,
+buttocks: :func:`torso_tapes`) and the rule skeleton's own measurements, all measured on the
+rest surface, mm) to the vector, the prediction clipped in
 the PCA basis (3 training s.d. per component). Trained by
 :func:`engine.skeleton.learned_training.train_skeleton` (``intus train skeleton``) on the even-id half of ANSUR II, each
 subject's body fitted to the outside measurements only (:mod:`engine.skeleton.ansur`). Weights:
@@ -55,9 +56,12 @@ _BREADTHS = ("pelvis_width", "pelvis_depth", "biacromial", "bicristal", "bitroch
              "elbow_r", "wrist_r", "ankle_r", "foot_r")
 #: stature fractions of the trunk-depth sections
 _DEPTH_LEVELS = (0.72, 0.62, 0.52)
+#: fractions of the iliocristale -> suprasternale height of the waist tapes
+_WAIST_LEVELS = (0.1, 0.2, 0.3)
 FEATURES = (("stature",) + tuple(f"height_{n}" for n in _HEIGHTS) + tuple(f"breadth_{n}" for n in _BREADTHS)
             + ("upperarm_skin", "forearm_skin") + tuple(f"depth_{f:.2f}" for f in _DEPTH_LEVELS)
-            + tuple(f"rules_{q}" for q in QUANTITIES))
+            + tuple(f"rules_{q}" for q in QUANTITIES)
+            + ("tape_chest",) + tuple(f"tape_waist_{f:.1f}" for f in _WAIST_LEVELS) + ("tape_buttock",))
 
 
 def measurements(skeleton: Any) -> NDArray[np.float64]:
@@ -152,7 +156,29 @@ def body_features(vertices_mm: Any, landmarks_mm: Mapping[str, Any], rules: Any)
         band = v[np.abs(v[:, 2] - z) < 10.0]
         out.append(float(np.ptp(band[:, 1])) if len(band) else 0.0)
     out += measurements(rules).tolist()
+    out += torso_tapes(v, lm)
     return np.array(out)
+
+
+def torso_tapes(vertices_mm: NDArray, lm: Mapping[str, NDArray]) -> list[float]:
+    """Torso tapes (mm; :func:`engine.body.measure.band_tape` on the vertices, arms kept out
+    by a left-right limit from the skin acromions' half distance ``h``): the chest (largest
+    tape 15-45 % of the iliocristale -> suprasternale height ``d`` below the suprasternale,
+    within 0.8 ``h``), the waist at :data:`_WAIST_LEVELS` of ``d`` above the iliocristale
+    (within 0.9 ``h``) and the buttocks (largest tape from 30 % of the trochanter ->
+    iliocristale height below the trochanter up to the iliocristale, within 1.2 ``h``) --
+    after ANSUR's chest, waist and buttock circumferences."""
+    from ..body.measure import band_tape
+
+    mid = 0.5 * (lm["acromion.R"] + lm["acromion.L"])
+    half = 0.5 * abs(float(lm["acromion.R"][0] - lm["acromion.L"][0]))
+    su, il, tr = float(lm["suprasternale"][2]), float(lm["iliocristale.R"][2]), float(lm["trochanter.R"][2])
+    d = su - il
+    v = vertices_mm[(vertices_mm[:, 2] > tr - 0.3 * (il - tr) - 10.0) & (vertices_mm[:, 2] < su + 10.0)]
+    chest = max(band_tape(v, z, mid, 0.8 * half) for z in np.linspace(su - 0.45 * d, su - 0.15 * d, 7))
+    waist = [band_tape(v, il + f * d, mid, 0.9 * half) for f in _WAIST_LEVELS]
+    butt = max(band_tape(v, z, mid, 1.2 * half) for z in np.linspace(tr - 0.3 * (il - tr), il, 7))
+    return [chest, *waist, butt]
 
 
 @dataclass(frozen=True, eq=False)
@@ -176,10 +202,13 @@ class LearnedSkeleton:
     features: tuple[str, ...] = FEATURES
 
     def predict(self, x: Any) -> NDArray[np.float64]:
-        """Shape vectors ``(N, 6)`` (or ``(6,)``) of feature rows ``(N, F)`` (or ``(F,)``)."""
+        """Shape vectors ``(N, 6)`` (or ``(6,)``) of feature rows ``(N, F)`` (or ``(F,)``): the
+        model's ``features``, or all of :data:`FEATURES` (those the model uses are taken)."""
         xa = np.asarray(x, float)
         one = xa.ndim == 1
         xa = np.atleast_2d(xa)
+        if xa.shape[1] == len(FEATURES) and self.features != FEATURES:  # a model of fewer features
+            xa = xa[:, [FEATURES.index(f) for f in self.features]]
         v = ((xa - self.x_mean) / self.x_sd) @ self.coef + self.intercept
         z = (v - self.v_mean) @ self.basis.T
         v = v + (np.clip(z, -CLIP_SD * self.z_sd, CLIP_SD * self.z_sd) - z) @ self.basis
@@ -207,7 +236,7 @@ class LearnedSkeleton:
                              "'intus train skeleton', or place the skeleton with skeleton='rules'")
         with np.load(p, allow_pickle=False) as z:
             feats = tuple(str(f) for f in z["features"])
-            if feats != FEATURES or tuple(str(f) for f in z["vector"]) != VECTOR:
+            if not set(feats) <= set(FEATURES) or tuple(str(f) for f in z["vector"]) != VECTOR:
                 raise ModelError(f"{p} was trained for other features or another skeleton vector: "
                                  "regenerate it with 'intus train skeleton'")
             return cls(z["x_mean"], z["x_sd"], z["coef"], z["intercept"], z["v_mean"], z["basis"], z["z_sd"],

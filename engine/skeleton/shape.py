@@ -51,6 +51,21 @@ def measure_bony(p: Mapping[str, NDArray]) -> dict[str, float]:
     }
 
 
+#: ANSUR II bony heights (column name -> bony landmark, right side) of :func:`bony_heights_mm`
+HEIGHTS = {"trochanterionheight": "trochanterion_r", "lateralfemoralepicondyleheight": "femoral_epicondyle_lat_r",
+           "tibialheight": "tibiale_r", "lateralmalleolusheight": "malleolus_lat_r",
+           "iliocristaleheight": "iliocristale_r", "acromialheight": "acromion_r"}
+
+
+def bony_heights_mm(skeleton: Any, floor_mm: float) -> dict[str, float]:
+    """ANSUR's bony landmark heights (:data:`HEIGHTS`, mm) of a placed skeleton at rest: the
+    landmarks' world height (LPS +z) above ``floor_mm`` (the body's sole, e.g. its lowest
+    vertex; ANSUR measures standing, from the floor)."""
+    p = skeleton.bony_points()
+    w = skeleton.world.apply_np(np.array([p[n] for n in HEIGHTS.values()]))
+    return {k: float(z - floor_mm) for k, z in zip(HEIGHTS, w[:, 2])}
+
+
 def stretch_skeleton(skeleton: Any, residuals_mm: Mapping[str, float], meshes: bool = True) -> Any:
     """A copy of a :class:`~engine.skeleton.placement.SubjectSkeleton` whose bones carry the
     residuals (mm, :data:`QUANTITIES`), as per-segment scale factors ``(L + r) / L``
