@@ -6,6 +6,8 @@ Modules (import them directly; this package imports nothing heavy):
 * :mod:`.tissues` -- skin, SAT, lungs, visceral and intra-muscular fat as meshes;
 * :mod:`.bones` -- the true skeleton: the subject's placed BSM skeleton posed in the body, bone-length
   residuals drawn from ANSUR II (the old rough placement stays selectable);
+* :mod:`.pose` -- posed phantoms (``PhantomSettings(pose="random")``): body and true skeleton
+  moved together out of the lying pose, the pose truth saved;
 * :mod:`.table` -- the volume-preserving flattening on the scanner table;
 * :mod:`.voxelize` -- meshes to voxel fractions and projection path lengths;
 * :mod:`.render_mri`, :mod:`.render_dxa` -- scanner physics shared with :mod:`engine.demo`;

@@ -34,7 +34,7 @@ this rough placement cannot create bone outside the skin.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from functools import lru_cache
 from typing import Any, Sequence
 
@@ -366,17 +366,25 @@ class PlacedSkeleton:
     joints_mm: dict[str, NDArray[np.float64]]
     residuals_mm: dict[str, float]
     fit: dict[str, float]
+    #: the rig fitted to the lying skin (its skinning weights pose a phantom, :mod:`.pose`)
+    rig: Any = field(default=None, repr=False, compare=False)
+    #: a posed phantom's pose truth (:func:`engine.phantom.pose.pose_truth`); None: lying pose
+    pose: dict[str, Any] | None = None
 
     def truth(self) -> dict[str, Any]:
-        """JSON-ready truth: joint centres (mm), q by name and as a vector, residuals, fit."""
+        """JSON-ready truth: joint centres (mm), q by name and as a vector, residuals, fit
+        (and, for a posed phantom, ``pose``)."""
         from ..skeleton.fit import COORDS
 
-        return {"joints_mm": {k: [float(x) for x in v] for k, v in self.joints_mm.items()},
-                "q": {n: float(v) for n, v in zip(COORDS, self.q)}, "q_vector": [float(v) for v in self.q],
-                "q_order": list(COORDS), "q_units": "rad (46 pose DOF), m (pelvis_tx/ty/tz, model frame)",
-                "bone_length_residuals_mm": dict(self.residuals_mm),
-                "measurements_mm": self.skeleton.measurements_mm(self.q),
-                "pose_fit_mm": dict(self.fit), "placement": SKELETON_PLACEMENT}
+        out = {"joints_mm": {k: [float(x) for x in v] for k, v in self.joints_mm.items()},
+               "q": {n: float(v) for n, v in zip(COORDS, self.q)}, "q_vector": [float(v) for v in self.q],
+               "q_order": list(COORDS), "q_units": "rad (46 pose DOF), m (pelvis_tx/ty/tz, model frame)",
+               "bone_length_residuals_mm": dict(self.residuals_mm),
+               "measurements_mm": self.skeleton.measurements_mm(self.q),
+               "pose_fit_mm": dict(self.fit), "placement": SKELETON_PLACEMENT}
+        if self.pose is not None:
+            out["pose"] = self.pose
+        return out
 
 
 def skeleton_bones_in_body(model: Any, phenotype: dict[str, float], tissues: BodyTissues,
@@ -409,4 +417,4 @@ def skeleton_bones_in_body(model: Any, phenotype: dict[str, float], tissues: Bod
     faces = {n: fc for n, _, _, fc in rajagopal_rest_bones()[0]}  # outward winding, same topology
     bones = [Mesh(m.vertices, faces.get(m.name, m.faces), name=m.name, color=COLORS["bone"]) for m in posed]
     return PlacedSkeleton(sk, f.q, bones, sk.joint_centres_mm(f.q), residuals,
-                          {"mean_mm": f.mean_mm, "max_mm": f.max_mm, "seconds": f.seconds})
+                          {"mean_mm": f.mean_mm, "max_mm": f.max_mm, "seconds": f.seconds}, rig=rig)

@@ -39,7 +39,7 @@ One phantom (:func:`simulate_phantom`):
 from __future__ import annotations
 
 import json
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any, Callable, Sequence
 
@@ -78,7 +78,10 @@ class PhantomSettings:
     with ANSUR bone-length residuals, :func:`engine.phantom.bones.skeleton_bones_in_body`),
     ``"rough"`` (the old interim approximation, :func:`~engine.phantom.bones.rough_bones_in_body`)
     or ``"none"``;
-    ``compression_mm``: fixed table depth, or None for the BMI rule.
+    ``compression_mm``: fixed table depth, or None for the BMI rule;
+    ``pose``: None (the lying pose) or ``"random"`` (a seeded pose drawn per subject: arms
+    abducted, elbows flexed, legs apart, head turned; body and bones moved together,
+    :mod:`engine.phantom.pose`; needs ``bones`` ``"skeleton"`` or ``"none"``).
     """
 
     mri_spacing: tuple[float, float, float] = (2.0, 2.0, 10.0)
@@ -89,6 +92,7 @@ class PhantomSettings:
     compression_mm: float | None = None
     tissue: TissueModel = field(default_factory=TissueModel)
     table: TableSettings = field(default_factory=TableSettings)
+    pose: str | None = None
 
 
 def compression_depth(bmi: float) -> float:
@@ -115,6 +119,8 @@ class PhantomData:
     provenance: dict[str, Any]
     #: the true skeleton (``bones="skeleton"``): joint centres (mm), q, residuals (PlacedSkeleton.truth)
     skeleton: dict[str, Any] | None = None
+    #: a posed phantom's pose truth (:func:`engine.phantom.pose.pose_truth`); None: lying pose
+    pose: dict[str, Any] | None = None
 
 
 def _as_progress(progress: Progress | Callable[[float, str], None] | None) -> Progress:
@@ -284,17 +290,25 @@ def _table_info(comp: Compression, before: BodyTissues) -> dict[str, Any]:
 def simulate_phantom(seed: int, index: int = 0, sex: str | None = None,
                      settings: PhantomSettings | None = None, model=None,  # type: ignore[no-untyped-def]
                      progress: Progress | Callable[[float, str], None] | None = None,
-                     cancel: CancelToken | None = None) -> PhantomData:
-    """Compute phantom ``index`` of ``seed`` in memory (see the module docstring)."""
+                     cancel: CancelToken | None = None, pose: str | None = None) -> PhantomData:
+    """Compute phantom ``index`` of ``seed`` in memory (see the module docstring).
+
+    ``pose`` overrides ``settings.pose`` when given (None: the lying pose, unchanged)."""
     from ..body.anny_model import anny_model
     from .bones import (ROUGH_PLACEMENT, SKELETON_PLACEMENT, draw_bone_residuals, rough_bones_in_body,
                         skeleton_bones_in_body)
+    from .pose import check_pose
     from .subjects import fit_phenotype
     from .tissues import attach_bones, build_tissues
 
     cfg = settings or PhantomSettings()
+    if pose is not None:
+        cfg = replace(cfg, pose=pose)
     if cfg.bones not in ("skeleton", "rough", "none"):
         raise InputError(f"phantom bones must be 'skeleton', 'rough' or 'none', not {cfg.bones!r}")
+    check_pose(cfg.pose)
+    if cfg.pose is not None and cfg.bones == "rough":
+        raise InputError("a posed phantom needs the skeleton bones (or none), not the rough placement")
     progress = _as_progress(progress)
     cancel = cancel or CancelToken()
     kids = seed_sequence(seed, index).spawn(5)  # 0: the subject (subjects.sample_subject)
@@ -305,11 +319,22 @@ def simulate_phantom(seed: int, index: int = 0, sex: str | None = None,
                   f"{subject.stature_mm:.0f} mm, {subject.weight_kg:.1f} kg")
     fit = fit_phenotype(subject, model, cancel)
     progress(0.08, "phenotype fitted")
+    posing = None
+    if cfg.pose is not None:
+        from .pose import Posing
+
+        posing = Posing(model, fit.phenotype, draw_bone_residuals(subject.sex, rng_bones),
+                        np.random.default_rng(seed_sequence(seed, index).spawn(6)[5]), cfg.pose, cancel)
     free = build_tissues(subject, fit, rng_tissue, model=model, tm=cfg.tissue,
-                         progress=progress.sub(0.08, 0.2), cancel=cancel)
+                         progress=progress.sub(0.08, 0.2), cancel=cancel, deform=posing)
     bones_note = "none"
     skeleton = None
-    if cfg.bones == "skeleton":
+    if posing is not None:
+        if cfg.bones == "skeleton":
+            skeleton = posing.placed
+            free = attach_bones(free, skeleton.bones, cfg.tissue)
+            bones_note = SKELETON_PLACEMENT
+    elif cfg.bones == "skeleton":
         skeleton = skeleton_bones_in_body(model, fit.phenotype, free, draw_bone_residuals(subject.sex, rng_bones),
                                           cancel)
         free = attach_bones(free, skeleton.bones, cfg.tissue)
@@ -349,13 +374,20 @@ def simulate_phantom(seed: int, index: int = 0, sex: str | None = None,
                   "bones": bones_note, "settings": _settings_dict(cfg),
                   **({"bone_length_residuals_mm": skeleton.residuals_mm} if skeleton is not None else {}),
                   "body_model": getattr(model, "name", "body")}
+    pose_truth = None
+    if posing is not None:
+        pose_truth = posing.truth
+        provenance["pose"] = cfg.pose
+        dxa.metadata["pose"] = cfg.pose
     progress(1.0, "phantom ready")
     return PhantomData(subject, fit, free, mri_t, dxa_t, mri_info, dxa_info, mri, labels, dxa, dxa_masks,
-                       comp, provenance, None if skeleton is None else skeleton.truth())
+                       comp, provenance, None if skeleton is None else skeleton.truth(), pose_truth)
 
 
 def _settings_dict(cfg: PhantomSettings) -> dict[str, Any]:
     d = asdict(cfg)
+    if d.get("pose") is None:  # the lying pose: the settings read as before the pose option
+        d.pop("pose", None)
     return json.loads(json.dumps(d, default=lambda o: list(o) if isinstance(o, tuple) else str(o)))
 
 
@@ -438,10 +470,14 @@ def write_phantom(data: PhantomData, folder: str | Path,
         "joints_free_mm": {k: np.asarray(v).tolist() for k, v in free.joints.items()},
         "bone_names": [b.name for b in free.bones], "skeleton": data.skeleton, "provenance": data.provenance,
         "deurenberg_body_fat_percent": deurenberg(s.bmi, s.age_years, s.sex)}
+    if data.pose is not None:
+        manifest["pose"] = data.pose
     write_text_atomic(truth / "phantom.json", json.dumps(manifest, indent=2, default=json_default))
     study = Study(name=f"Intus phantom (seed {s.seed}, subject {s.index})", images=[data.mri],
                   labels=[data.labels, data.dxa_masks], meshes=study_meshes, dxa=data.dxa, files=files,
-                  provenance={**data.provenance, "subject": s.to_dict()})
+                  provenance={**data.provenance, "subject": s.to_dict(),
+                              # ground truth, hidden when the study is opened (app.model.layers.is_truth)
+                              "truth_layers": [m.name for m in study_meshes] + [data.labels.name, data.dxa_masks.name]})
     study.save(root)
     progress(1.0, "phantom study written")
     return study
@@ -459,8 +495,12 @@ def deurenberg(bmi: float, age: float, sex: str) -> float:
 
 def generate(out_dir: str | Path, seed: int, sex: str | None = None, count: int = 1,
              progress: Progress | Callable[[float, str], None] | None = None,
-             cancel: CancelToken | None = None, settings: PhantomSettings | None = None) -> list[Study]:
+             cancel: CancelToken | None = None, settings: PhantomSettings | None = None,
+             pose: str | None = None) -> list[Study]:
     """Generate ``count`` phantom studies into ``out_dir/phantom_{seed}_{index:03d}``.
+
+    ``pose``: None (the lying pose, or ``settings.pose``) or ``"random"`` (a seeded pose per
+    subject, :mod:`engine.phantom.pose`).
 
     ``sex``: ``'female'``/``'male'`` (or ``F``/``M``) for all subjects, None for 50/50.
     ``progress`` is a :class:`~engine.jobs.Progress` or ``callback(fraction, message)``;
@@ -479,7 +519,7 @@ def generate(out_dir: str | Path, seed: int, sex: str | None = None, count: int 
     studies = []
     for i, _ in enumerate(subjects):
         p = progress.sub(i / count, (i + 1) / count)
-        data = simulate_phantom(seed, i, sex, settings, progress=p.sub(0.0, 0.85), cancel=cancel)
+        data = simulate_phantom(seed, i, sex, settings, progress=p.sub(0.0, 0.85), cancel=cancel, pose=pose)
         studies.append(write_phantom(data, root / f"phantom_{seed}_{i:03d}", p.sub(0.85, 1.0), cancel))
     return studies
 

@@ -42,7 +42,7 @@ from __future__ import annotations
 
 import functools
 from dataclasses import dataclass, field, replace
-from typing import Any, Sequence
+from typing import Any, Callable, Sequence
 
 import numpy as np
 from numpy.typing import NDArray
@@ -434,11 +434,14 @@ def attach_bones(tissues: BodyTissues, bones: Sequence[Mesh], tm: TissueModel | 
 
 def build_tissues(subject: Subject, fit: PhenotypeFit, rng: np.random.Generator,
                   bones: Sequence[Mesh] | None = None, model=None, tm: TissueModel | None = None,  # type: ignore[no-untyped-def]
-                  progress: Progress | None = None, cancel: CancelToken | None = None) -> BodyTissues:
+                  progress: Progress | None = None, cancel: CancelToken | None = None,
+                  deform: Callable[[BodyTissues], BodyTissues] | None = None) -> BodyTissues:
     """The subject's :class:`BodyTissues` (lying pose, no table contact yet).
 
     ``bones``: bone surfaces in world mm placed in this body (e.g. from
     :func:`engine.phantom.bones.rough_bones_in_body`); None or empty: no bone tissue.
+    ``deform``: applied to the skin, lean surface and joints (no regions yet) before the
+    organs and fat depots are made in them (a posed phantom, :mod:`engine.phantom.pose`).
     """
     from ..body.anny_model import anny_model
 
@@ -449,6 +452,10 @@ def build_tissues(subject: Subject, fit: PhenotypeFit, rng: np.random.Generator,
     skin, lean, keep, t, joints = body_surfaces(model, fit, subject.sex, tm)
     progress(0.3, "subcutaneous fat")
     cancel.raise_if_cancelled()
+    if deform is not None:
+        posed = deform(BodyTissues(skin, lean, None, None, None, [], [], joints, keep, t, {}))
+        skin, lean, joints = posed.skin, posed.lean, posed.joints
+        cancel.raise_if_cancelled()
     bmi = fit.mass_kg / (fit.stature_mm / 1000.0) ** 2
     lungs, vat, imat, info = region_meshes(lean, joints, skin, subject.sex, bmi, subject.age_years,
                                            rng, tm, cancel)

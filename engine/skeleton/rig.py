@@ -257,6 +257,21 @@ def _as_q(q: Any) -> NDArray[np.float64] | None:
     return t.reshape(-1)[:N_Q].double().numpy()
 
 
+def rest_surface(model: Any, shape: Any = None) -> tuple[torch.Tensor, NDArray[np.float64]]:
+    """(shape ``(1, S)``, rest surface ``(N, 3)`` world LPS mm) of a body-model shape
+    (``(1, S)``, ``{name: value}`` or None for the model's default): the body in its zero
+    pose placed by the model's native transform."""
+    if isinstance(shape, Mapping):
+        shape_t = model.shape_from_dict(dict(shape))
+    elif shape is None:
+        shape_t = model.default_shape()
+    else:
+        shape_t = torch.as_tensor(shape, dtype=model.dtype).reshape(1, -1)
+    with torch.no_grad():
+        out = model(shape_t, model.zero_pose())
+    return shape_t, out.vertices[0].double().numpy()
+
+
 def build_rig(model: Any, shape: Any = None, landmarks: LandmarkSet | None = None,
               generic: GenericSkeleton | None = None, ik_iterations: int = 60, skeleton: str = "learned",
               model_path: Any = None) -> Rig:
@@ -266,16 +281,8 @@ def build_rig(model: Any, shape: Any = None, landmarks: LandmarkSet | None = Non
     origin. ``skeleton``: the placement (:func:`~engine.skeleton.placement.place_skeleton`:
     ``"learned"``, the default, or ``"rules"``; ``model_path``: a trained learned skeleton
     instead of the shipped one)."""
-    if isinstance(shape, Mapping):
-        shape_t = model.shape_from_dict(dict(shape))
-    elif shape is None:
-        shape_t = model.default_shape()
-    else:
-        shape_t = torch.as_tensor(shape, dtype=model.dtype).reshape(1, -1)
+    shape_t, rest = rest_surface(model, shape)
     lms = landmarks or landmarks_for(model.name)
-    with torch.no_grad():
-        out = model(shape_t, model.zero_pose())
-    rest = out.vertices[0].double().numpy()
     sk = place_skeleton(rest, lms, generic, ik_iterations=ik_iterations, skeleton=skeleton, model_path=model_path)
     w = skin_weights(model, sk, rest)
     return Rig(sk, rest, np.asarray(model.faces, np.int64), w, lms, model.name, model.shape_to_dict(shape_t))

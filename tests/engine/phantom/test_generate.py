@@ -51,6 +51,8 @@ def test_files_progress_and_manifest(phantom):
     assert np.array_equal(back.images[0].array, study.images[0].array)
     assert back.dxa is not None and back.dxa.sex == truth["subject"]["sex"]
     assert [m.name for m in back.meshes] == ["Body (MRI)", "Bones (MRI)"]
+    # all of them ground truth: listed for the viewer, which opens them hidden
+    assert back.provenance["truth_layers"] == ["Body (MRI)", "Bones (MRI)", "Tissues (truth)", "DXA masks (truth)"]
 
 
 def test_same_seed_same_phantom(phantom, small_settings):
