@@ -14,10 +14,15 @@ limbs and trunk, and a world translation::
   direction, refreshed during the fit); squared, units of 10 mm;
 * ``E_lm``: optional 2-D landmarks (joint name -> pixel) against projected joints;
 * ``E_shape``: Gaussian prior on the phenotypes (age near adult, gender near the DXA's
-  recorded sex when known); ``E_pose``: Gaussian prior around a lying reference pose (arms
-  along the body, hands a little away from the thighs, legs straight); ``E_hand``: the hand
-  centres stay in the coronal plane of the mid-thighs (A-P offset, which the silhouette
-  cannot see) and near the mid-thigh height.
+  recorded sex when known); ``E_pose``: Gaussian prior around the reference pose the fit
+  also starts from: by default the pose estimated from the silhouette
+  (:func:`engine.fitting.dxa_pose.estimate_dxa_pose`: arm, forearm, thigh and shank angles
+  and the head tilt in the coronal plane, so that arms away from the trunk, legs apart or a
+  tilted head start in the right basin), with ``DxaFitOptions(pose_init=False)`` (or when no
+  estimate is found) a fixed lying pose (arms along the body, hands a little away from the
+  thighs, legs straight); ``E_hand``: the hand centres stay in the coronal plane of the
+  mid-thighs (A-P offset, which the silhouette cannot see) and, with the fixed lying pose
+  only, near the mid-thigh height.
 
 Two Adam stages (placement + limbs + height first, then everything) on the mask resampled
 to ``work_spacing_mm``. The metric is the IoU of the rasterised projected body against M_S
@@ -74,6 +79,9 @@ class DxaFitOptions:
     arm_abduction_deg: float = 8.0
     forearm_abduction_deg: float = 12.0
     leg_abduction_deg: float = 4.0
+    #: start (and centre the pose prior) at the pose estimated from the silhouette
+    #: (:func:`engine.fitting.dxa_pose.estimate_dxa_pose`) instead of the fixed lying pose
+    pose_init: bool = True
 
 
 @dataclass
@@ -212,7 +220,18 @@ def _fit_dxa(mask, geometry, model, landmarks, sex, height_m, options, progress,
     hi = torch.as_tensor(model.shape_ranges[:, 1], dtype=torch.float32)
     sigma_span = (hi - lo)[None]
 
-    ref_pose = lying_pose(model, s0, opts.arm_abduction_deg, opts.forearm_abduction_deg, opts.leg_abduction_deg)
+    pose_estimate, pose_note = None, ""
+    if opts.pose_init:
+        from .dxa_pose import estimate_dxa_pose
+
+        try:
+            pose_estimate = estimate_dxa_pose(full_mask, geometry, height_m)
+        except InputError as exc:  # no head / trunk where a body has them: the fixed lying pose
+            pose_note = f"no pose estimate ({exc}); started from the lying pose"
+    if pose_estimate is not None:
+        ref_pose = pose_estimate.anny_pose(model, s0)
+    else:
+        ref_pose = lying_pose(model, s0, opts.arm_abduction_deg, opts.forearm_abduction_deg, opts.leg_abduction_deg)
     pose_joints = [model.landmarks[k] for k in POSE_SIGMA if k in model.landmarks]
     pose_sig = pose_sigma_native(model, pose_joints_names := [k for k in POSE_SIGMA if k in model.landmarks])
     stage1_idx = [i for i, k in enumerate(pose_joints_names) if k in STAGE1_JOINTS]
@@ -327,7 +346,9 @@ def _fit_dxa(mask, geometry, model, landmarks, sex, height_m, options, progress,
                 hand = v[hand_v[side]].mean(0)
                 d = hand - mid
                 depth = d @ normal_t
-                eh = eh + (depth / 20.0) ** 2 + ((d - depth * normal_t).norm() / 300.0) ** 2
+                eh = eh + (depth / 20.0) ** 2
+                if pose_estimate is None:  # the fixed lying pose: the hands also near mid-thigh height
+                    eh = eh + ((d - depth * normal_t).norm() / 300.0) ** 2
         e["hand"] = opts.w_hand * eh
         if lm_items:
             el = sum((((project(j[k][None], wgeom)[0] - p) * scale_px).norm() / tau) ** 2 for k, p in lm_items)
@@ -393,6 +414,10 @@ def _fit_dxa(mask, geometry, model, landmarks, sex, height_m, options, progress,
     metrics = {"boundary_mm": bmm, "seconds": time.monotonic() - t0, "iterations": it,
                "converged": all(x["converged"] for x in stages if x["iterations"]), "stages": stages,
                "energy": terms, "work_spacing_mm": pix_mm}
+    if pose_estimate is not None:
+        metrics["pose_estimate"] = {"angles_deg": pose_estimate.angles, "limbs": pose_estimate.limbs}
+    elif pose_note:
+        metrics["pose_estimate"] = {"note": pose_note}
     progress(1.0, f"IoU {score:.3f}")
     return DxaFit(model.name, model.shape_to_dict(shape_final), pose[0].double().numpy(),
                   trans.detach().double().numpy(), transform, verts, joints, np.asarray(faces, np.int64),
