@@ -4,7 +4,10 @@ in red with the reason) and parameters, re-run with changed weights.
 
 A finished fit is appended to ``study.fits``; its layers (:mod:`app.model.fitting.layers`: the body
 mesh, outlined on the slice views and semi-transparent in 3-D, and for a DXA fit the
-agreement map) replace those of the previous fit. The weights form is filled from
+agreement map) join those of the earlier fits, side by side under their own names ("DXA body
+fit 2"; only the newest agreement map stays shown). A body fitted in another position than a
+scan it is drawn on (supine DXA, prone MRI) is flagged: a warning on its layer and in the log.
+The weights form is filled from
 :func:`app.model.fitting.weights.all_weight_specs` in a job the first time the dock is shown (it
 imports torch).
 """
@@ -21,7 +24,7 @@ from PySide6.QtWidgets import (QCheckBox, QComboBox, QDockWidget, QFormLayout, Q
 
 from intus.engine.jobs import Job
 
-from ..model.fitting.layers import is_fit_layer
+from ..model.fitting.layers import show_latest_agreement
 from ..model.fitting.names import display_name
 from ..model.fitting.weights import CHOICE_TEXT, WeightSpec, all_weight_specs, changed
 
@@ -318,10 +321,18 @@ class FitPanel(QDockWidget):
             self.main.report_error("Cannot fit", InputError(str(e)))
             return None
         item = self.item_combo.currentText() if kind in ("mri", "mesh") else None
+        image = next((im for im in self.main.doc.study.images if im.name == item), None) if kind == "mri" else None
+        if getattr(image, "rgb", False) and "channel" not in weights:  # a colour volume: which grayscale
+            from .. import dialogs
+
+            ch = dialogs.ask_channel(self.main, image.name, "The MRI body fit")
+            if ch is None:
+                return None
+            weights["channel"] = ch
         job = fit_study_job(self.main.doc.study, kind, item, weights)
         self.status.setText(f"{job.name}…")
-        self.handle = self.main.run_layer_job(job.name, job.fn, f"{job.name} failed", replace=is_fit_layer,
-                                              on_added=lambda result, _layers: self._on_fitted(result))
+        self.handle = self.main.run_layer_job(job.name, job.fn, f"{job.name} failed",
+                                              on_added=lambda result, layers: self._on_fitted(result, layers))
         self.handle.progress.connect(self._on_progress)
         self.handle.ended.connect(self._on_ended)
         self.run_button.setEnabled(False)
@@ -346,10 +357,14 @@ class FitPanel(QDockWidget):
         elif handle.state == "failed":
             self.status.setText(f"failed: {handle.error}")
 
-    def _on_fitted(self, result) -> None:
-        """The fit's layers replaced the previous fit's (:meth:`MainWindow.run_layer_job`):
-        keep the fit in the study and show its numbers."""
+    def _on_fitted(self, result, layers=()) -> None:
+        """The fit's layers were added beside the earlier fits' (:meth:`MainWindow.run_layer_job`):
+        keep the fit in the study, show its numbers, say where its posture differs from a scan's."""
         self.main.doc.study.fits.append(result)
+        show_latest_agreement(self.main.doc.layers)
+        for layer in layers:
+            for warning in getattr(layer, "frame_warnings", []):
+                log.warning("%s", warning)
         self.main.tabs.setTabVisible(0, True)  # the 3-D view shows the body
         m = result.metrics
         head = ", ".join(f"{k} {_fmt(m[k])}" for k in ("iou", "mean_mm", "p95_mm", "volume_diff_pct") if k in m)

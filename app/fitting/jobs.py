@@ -8,7 +8,7 @@ from typing import Any
 from intus.engine.jobs import CancelToken, Job, Progress
 from intus.engine.study import Study
 
-from ..model.fitting.layers import fit_layers
+from ..model.fitting.layers import fit_layers, unique_fit_name
 
 FIT_TITLES = {"dxa": "Fit the body to the DXA scan", "mri": "Fit the body to the MRI skin",
               "mesh": "Register the body model to the mesh"}
@@ -20,7 +20,8 @@ def fit_study_job(study: Study, kind: str | None = None, item: str | None = None
     ``item`` and ``weights``) after making sure the Anny cache exists
     (:func:`engine.body.cache.ensure_cache_job`: instant when built, else about a minute in a
     child process). Returns ``(BodyFitResult, layers)`` with the layers that show it
-    (:func:`app.model.fitting.layers.fit_layers`); ``study`` itself is not changed."""
+    (:func:`app.model.fitting.layers.fit_layers`), named apart from the study's earlier fits
+    ("DXA body fit 2"); ``study`` itself is not changed."""
     weights = dict(weights or {})
 
     def run(progress: Progress, cancel: CancelToken) -> tuple[Any, list]:
@@ -35,6 +36,7 @@ def fit_study_job(study: Study, kind: str | None = None, item: str | None = None
             from intus.engine.segmentation.provenance import jsonable
 
             result.source["weights"] = jsonable(weights)
+        result.name = unique_fit_name(result.name, (r.name for r in study.fits))  # beside the earlier fits
         cancel.raise_if_cancelled()
         layers = fit_layers(result, study, progress.sub(0.9, 1.0), cancel)
         return result, layers

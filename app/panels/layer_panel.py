@@ -8,7 +8,8 @@ from PySide6.QtGui import QColor, QIcon, QPixmap
 from PySide6.QtWidgets import (QColorDialog, QComboBox, QDockWidget, QHeaderView, QMenu, QPushButton, QSlider,
                                QStyle, QTreeWidget, QTreeWidgetItem)
 
-from ..model.layers import COLORMAPS, ImageLayer, LabelLayer, Layer, LayerList, MeshGroupLayer, MeshLayer
+from ..model.layers import (COLORMAPS, LABEL_STYLES, ImageLayer, LabelLayer, Layer, LayerList, MeshGroupLayer,
+                            MeshLayer)
 
 _KIND_TEXT = {"image": "image", "labels": "labels", "mesh": "mesh", "mesh_group": "meshes"}
 #: item data role of a group part's row: the part's (child :class:`MeshLayer`'s) uid
@@ -22,12 +23,14 @@ def row_text(layer: Layer) -> str:
 
 def layer_warnings(layer: Layer) -> list[str]:
     """What makes the layer's numbers doubtful, shown for as long as it holds: an image whose
-    file stated no pixel spacing (1 mm assumed, :mod:`engine.io.spacing`)."""
+    file stated no pixel spacing (1 mm assumed, :mod:`engine.io.spacing`); a fitted body drawn
+    over a scan taken in another position (``frame_warnings``, :mod:`engine.fitting.frame`)."""
+    out = list(getattr(layer, "frame_warnings", None) or [])
     image = getattr(layer, "image", None)
     if image is not None and getattr(image, "spacing_assumed", False):
-        return ["pixel spacing ASSUMED (1 mm): the file has no PixelSpacing, so sizes, areas, "
-                "volumes and fits in mm are unknown; the command line takes --spacing ROW_MM COL_MM"]
-    return []
+        out.insert(0, "pixel spacing ASSUMED (1 mm): the file has no PixelSpacing, so sizes, areas, "
+                   "volumes and fits in mm are unknown; the command line takes --spacing ROW_MM COL_MM")
+    return out
 
 
 def layer_tooltip(layer: Layer) -> str:
@@ -166,13 +169,7 @@ class LayerPanel(QDockWidget):
             self.tree.setItemWidget(item, 1, slider)
             self.sliders[layer.uid] = slider
             if isinstance(layer, ImageLayer):
-                combo = QComboBox()
-                combo.addItems(list(COLORMAPS))
-                combo.setCurrentText(layer.colormap)
-                combo.setToolTip("colour map")
-                combo.currentTextChanged.connect(lambda t, l=layer: setattr(l, "colormap", t))
-                self.tree.setItemWidget(item, 2, combo)
-                self.editors[layer.uid] = combo
+                self._add_choice(item, layer, "colormap", COLORMAPS, "colour map")
             elif isinstance(layer, MeshLayer):
                 btn = QPushButton()
                 btn.setIcon(swatch(layer.color, 14))
@@ -187,13 +184,24 @@ class LayerPanel(QDockWidget):
                 child.setCheckState(0, Qt.Checked if layer.outline else Qt.Unchecked)
                 child.setToolTip(0, "draw the mesh's contour on the slice views and its projected outline on DXA")
                 item.addChild(child)
-            elif isinstance(layer, LabelLayer):
+            elif isinstance(layer, LabelLayer):  # LabelLayer.style: filled, or each label's outline only
+                self._add_choice(item, layer, "style", LABEL_STYLES, "draw the labels filled, or their outlines only")
                 self._fill_label_rows(item, layer, only_present=True)
                 item.setExpanded(len(layer.table) <= 8)
             elif isinstance(layer, MeshGroupLayer):
                 self._fill_group_rows(item, layer)
         finally:
             self._updating = False
+
+    def _add_choice(self, item: QTreeWidgetItem, layer: Layer, attr: str, choices, tip: str) -> None:
+        """A combo box in the row's third column that sets ``layer.<attr>`` to one of ``choices``."""
+        combo = QComboBox()
+        combo.addItems(list(choices))
+        combo.setCurrentText(getattr(layer, attr))
+        combo.setToolTip(tip)
+        combo.currentTextChanged.connect(lambda t, l=layer: setattr(l, attr, t))
+        self.tree.setItemWidget(item, 2, combo)
+        self.editors[layer.uid] = combo
 
     def _fill_label_rows(self, item: QTreeWidgetItem, layer: LabelLayer, only_present: bool) -> None:
         """One child row per label (only those present, when asked and some are)."""
@@ -303,8 +311,8 @@ class LayerPanel(QDockWidget):
             elif attr in ("name", "modified"):
                 item.setText(0, row_text(layer))
                 item.setToolTip(0, layer_tooltip(layer))
-            elif attr == "colormap" and isinstance(self.editors.get(layer.uid), QComboBox):
-                self.editors[layer.uid].setCurrentText(layer.colormap)  # type: ignore[attr-defined]
+            elif attr in ("colormap", "style") and isinstance(self.editors.get(layer.uid), QComboBox):
+                self.editors[layer.uid].setCurrentText(getattr(layer, attr))  # type: ignore[attr-defined]
             elif attr == "color" and isinstance(layer, MeshLayer):
                 item.setIcon(0, swatch(layer.color))
                 btn = self.editors.get(layer.uid)

@@ -46,7 +46,7 @@ from .store import BodyFitResult
 #: per-kind settings that are not fields of the kind's options dataclass
 _EXTRA = {
     "dxa": ("sex", "height_m", "landmarks", "use_study_masks"),
-    "mri": ("sex", "table_normal", "use_study_masks", "smoothing_mm", "threshold"),
+    "mri": ("sex", "table_normal", "use_study_masks", "smoothing_mm", "threshold", "channel"),
     "mesh": ("sex", "free_form", "units", "frame", "start_pose"),
 }
 
@@ -235,7 +235,8 @@ def _fit_mri(image: Image, study: Study | None, opts: Any, extra: dict[str, Any]
         mask = fill_body(lab.array > 0, _axial_axis(image))
         mask_src = f"study label map {lab.name!r}"
     else:
-        mask = body_mask(image, float(extra.get("smoothing_mm", 2.0)), extra.get("threshold"))
+        mask = body_mask(image, float(extra.get("smoothing_mm", 2.0)), extra.get("threshold"),
+                         channel=extra.get("channel"))
         mask_src = "threshold"
     cancel.raise_if_cancelled()
     progress(0.05, "skin points")
@@ -319,6 +320,10 @@ def fit_input(study_or_path: Study | DxaScan | Image | Mesh | str | Path, *, kin
         run = _fit_mesh
     fit, source = run(target, study, opts, extra, model, progress.sub(0.05, 1.0), cancel)
     source = {"input": label, "kind": k, **source}
+    from .frame import position_of
+
+    if position_of(target) is not None:  # the fitted body's posture (engine.fitting.frame)
+        source["position"] = position_of(target)
     return BodyFitResult.of(fit, source=source)
 
 

@@ -361,6 +361,9 @@ def _patient(get: Any) -> dict[str, Any]:
     weight = _float(get("PatientWeight"))
     if weight is not None and weight > 0:
         out["weight_kg"] = weight
+    position = _text(get("PatientPosition")).strip().upper()
+    if position:  # HFS, HFP, FFS... (engine.fitting.frame): metadata "patient_position"
+        out["position"] = position
     return out
 
 
@@ -373,6 +376,7 @@ _WANTED: dict[int, tuple[str, bool]] = {
     0x00082111: ("DerivationDescription", False), 0x00100040: ("PatientSex", False),
     0x00101010: ("PatientAge", False), 0x00101020: ("PatientSize", False),
     0x00101030: ("PatientWeight", False), 0x00180050: ("SliceThickness", False),
+    0x00185100: ("PatientPosition", False),
     0x00180088: ("SpacingBetweenSlices", False), 0x00181030: ("ProtocolName", False),
     0x00181164: ("ImagerPixelSpacing", False), 0x00182002: ("FrameLabelVector", False),
     0x0020000E: ("SeriesInstanceUID", False), 0x00200011: ("SeriesNumber", False),
@@ -1596,6 +1600,8 @@ def _read_dxa_files(files: list[DicomFile], source: Path) -> DxaScan:
         md[SPACING_ASSUMED] = True
     if "age" in pat:
         md["patient_age"] = pat["age"]
+    if "position" in pat:
+        md["patient_position"] = pat["position"]
     return DxaScan(soft=soft, bone=bone, sex=sex, height_m=height,
                    weight_kg=pat.get("weight_kg"), metadata=md)
 

@@ -54,6 +54,7 @@ DISPLAY_NAMES: dict[str, str] = {
     "arm_abduction_deg": "Arm abduction (degrees)",
     "forearm_abduction_deg": "Forearm abduction (degrees)",
     "leg_abduction_deg": "Leg abduction (degrees)",
+    "pose_init": "Start from the estimated pose",
     # options: flags and per-kind settings
     "flag_below_iou": "Flag below IoU",
     "flag_mean_mm": "Flag above mean distance (mm)",
@@ -65,6 +66,7 @@ DISPLAY_NAMES: dict[str, str] = {
     "table_normal": "Table side",
     "smoothing_mm": "Smoothing (mm)",
     "threshold": "Body threshold (image units)",
+    "channel": "Grayscale of a colour image",
     "free_form": "Free-form stage",
     "units": "Mesh units",
     "frame": "Mesh axes",

@@ -74,6 +74,21 @@ class LabelPlane:
     alphas: NDArray[np.uint8]
 
 
+def label_edges(data: NDArray) -> NDArray[np.uint8]:
+    """The outline of every label of a 2-D slice ``data`` (h, w): a pixel keeps its value
+    where one of its 4 neighbours holds another value (background included), else 0 -- one
+    pixel wide, inside each label. The slice's own border is not an edge."""
+    lab = np.asarray(data)
+    edge = np.zeros(lab.shape, dtype=bool)
+    dv = lab[1:] != lab[:-1]
+    edge[1:] |= dv
+    edge[:-1] |= dv
+    dh = lab[:, 1:] != lab[:, :-1]
+    edge[:, 1:] |= dh
+    edge[:, :-1] |= dh
+    return np.where(edge, lab, 0).astype(np.uint8, copy=False)
+
+
 def compose(planes: list[ImagePlane | LabelPlane], out: NDArray[np.uint8]) -> NDArray[np.uint8]:
     """Alpha-composite ``planes`` (bottom first) over black into ``out`` (h, w, 4) uint8."""
     if out.ndim != 3 or out.shape[2] != 4 or out.dtype != np.uint8 or not out.flags.c_contiguous:

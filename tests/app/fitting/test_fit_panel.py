@@ -193,13 +193,19 @@ def test_a_dxa_fit_runs_as_a_job_and_shows_metrics_outline_and_agreement(window,
     edge = bv.widget_pos_at_world(g.index_to_world((9.5, 40, 0)))  # the box's left edge
     win = px[int(edge.y()) - 4:int(edge.y()) + 5, int(edge.x()) - 4:int(edge.x()) + 5].astype(int)
     assert (np.abs(win - FIT_COLOR).max(axis=2) <= 40).any()
-    # re-run: a flagged fit replaces the previous fit's layers and is shown in red
+    # re-run: a flagged fit joins the first one, side by side under its own name, shown in red;
+    # only the newest agreement map stays shown (overlaid they would mix)
+    agree.visible = True
     panel.run_button.click()
     qtbot.waitUntil(lambda: len(study.fits) == 2 and panel.handle is None, timeout=10000)
     assert fake.calls[-1] == ("fit", "dxa", None, {"w_out": 2.5})
     fits = [l for l in window.doc.layers if is_fit_layer(l)]
-    assert len(fits) == 2 and body not in fits and agree not in fits
-    assert tuple(next(l for l in fits if l.kind == "mesh").color) == FLAGGED_COLOR
+    assert len(fits) == 4 and body in fits and agree in fits
+    assert [r.name for r in study.fits] == ["DXA body fit", "DXA body fit 2"]
+    assert [l.name for l in fits] == ["DXA body fit", "DXA body fit agreement", "DXA body fit 2",
+                                      "DXA body fit 2 agreement"]
+    assert body.visible and not agree.visible and fits[3].visible
+    assert tuple(fits[2].color) == FLAGGED_COLOR and tuple(body.color) == FIT_COLOR
     assert panel.flag_label.isVisible() and "IoU 0.31 is below 0.85" in panel.flag_label.text()
     t = panel.metrics_table
     r = next(i for i in range(t.rowCount()) if t.item(i, 0).data(Qt.UserRole) == "flagged")
@@ -237,12 +243,16 @@ def test_a_running_fit_can_be_cancelled(window, panel, dxa_study, qtbot, monkeyp
     assert not [l for l in window.doc.layers if is_fit_layer(l)]
 
 
-def test_a_study_with_fits_opens_with_the_latest_fit_shown(dxa_study):
-    dxa_study.fits.extend([dxa_result(True, "old"), dxa_result()])
+def test_a_study_with_fits_opens_with_every_fit_and_the_latest_agreement_shown(dxa_study):
+    old, new = dxa_result(True, "old"), dxa_result()
+    new.name = "DXA body fit 2"
+    dxa_study.fits.extend([old, new])
     doc = build_document(dxa_study)
     fits = [l for l in doc.layers if is_fit_layer(l)]
-    assert [l.kind for l in fits] == ["mesh", "labels"]
-    assert all(l.fit_result is dxa_study.fits[-1] for l in fits)
+    assert [l.kind for l in fits] == ["mesh", "labels", "mesh", "labels"]
+    assert [l.fit_result for l in fits] == [old, old, new, new]
+    assert [l.visible for l in fits] == [True, False, True, True]
+    fits = fits[2:]
     assert available_inputs(dxa_study)["fitted_body"] is dxa_study.fits[-1].fit
     counts = np.bincount(fits[1].array.ravel(), minlength=4)
     assert counts[1] and counts[2] and counts[3]  # model only, mask only and both are all there
