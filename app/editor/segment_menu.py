@@ -64,7 +64,7 @@ def segmentation_actions(win) -> dict[str, Any]:
 def run_segmentation(win, name: str, **params: Any):
     """Run method ``name`` on the open study as a job; returns its handle (``None`` when it
     cannot start). nnU-Net asks for a model folder unless ``model_folder`` is given."""
-    from intus.engine.segmentation import METHODS, segment_job
+    from intus.engine.segmentation import METHODS, resolve_input, segment_job
 
     if name not in METHODS:
         win.report_error("Segmentation", InputError(f"unknown segmentation method {name!r}"))
@@ -78,7 +78,22 @@ def run_segmentation(win, name: str, **params: Any):
         if not folder:
             return None
         params["model_folder"] = folder
-    job = segment_job(win.doc.study, name, **params)
+    target: Any = win.doc.study
+    item = resolve_input(win.doc.study, name) if METHODS[name].input_kind != "dxa" else None
+    if getattr(item, "rgb", False):  # a colour image: run on the grayscale image the user picks
+        from .. import dialogs
+
+        ch = params.pop("channel", None)
+        if ch is None:
+            ch = dialogs.ask_channel(win, item.name, METHODS[name].title)
+            if ch is None:
+                return None
+        try:
+            target = item.grayscale(ch)
+        except IntusError as e:
+            win.report_error(f"Cannot run {name}", e)
+            return None
+    job = segment_job(target, name, **params)
 
     def produce(progress, cancel):
         lm = job.fn(progress, cancel)
