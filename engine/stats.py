@@ -51,7 +51,8 @@ def label_stats(labels: LabelMap, image: Image | NDArray | None = None, *,
 
     ``values``: the labels to report (default: the table's labels, plus any value present
     but not listed); ``include_empty``: keep table labels with no voxels; ``image``: an
-    :class:`Image` (or array) on the same grid for mean / SD; ``total``: append a row for
+    :class:`Image` (or array) on the same grid for mean / SD (of a colour image: its
+    luminance, :func:`engine.image.luminance`); ``total``: append a row for
     the whole body.
     """
     arr = labels.array
@@ -59,6 +60,10 @@ def label_stats(labels: LabelMap, image: Image | NDArray | None = None, *,
     img = None
     if image is not None:
         img = image.array if isinstance(image, Image) else np.asarray(image)
+        if isinstance(image, Image) and image.rgb:  # a colour image: mean / SD of its luminance
+            from .image import luminance
+
+            img = luminance(img)
         if img.ndim == 2:
             img = img[None]
         if img.shape != arr.shape:
@@ -154,3 +159,50 @@ def to_csv(rows: Sequence[LabelStats], *, digits: int = 4) -> str:
 def to_dicts(rows: Sequence[LabelStats]) -> list[dict]:
     """Rows as JSON-able dicts (for ``--json`` output)."""
     return [asdict(r) for r in rows]
+
+
+@dataclass(frozen=True)
+class LabelAgreement:
+    """How one label of a label map agrees with a reference map: ``dice`` = 2 |A ∩ B| /
+    (|A| + |B|) (None when the label is in neither), volumes (ml; cm² for 2-D maps, as in
+    :class:`LabelStats`) here and in the reference, ``difference_ml`` = here - reference and
+    ``difference_percent`` = 100 x difference / reference (None for an empty reference)."""
+
+    value: int
+    name: str
+    dice: float | None
+    volume_ml: float
+    reference_ml: float
+    difference_ml: float
+    difference_percent: float | None
+
+
+def compare_labels(labels: LabelMap, reference: LabelMap, values: Sequence[int] | None = None
+                   ) -> tuple[list[LabelAgreement], str]:
+    """Per-label Dice and volumes of ``labels`` against ``reference`` (matched by label value,
+    e.g. a predicted tissue map and a segmentation, both ``LabelTable.named("tissues")``).
+    ``reference`` is laid onto ``labels``' grid first (:func:`engine.resample.labelmap_on_grid`:
+    exactly when the grids share voxel centres, else nearest neighbour). ``values``: the
+    labels to compare (default: those of ``labels``' table, else every value present in
+    either). Returns (rows, how the reference was laid on the grid)."""
+    from .resample import labelmap_on_grid
+
+    ref, how = labelmap_on_grid(reference, labels.geometry, labels.shape)
+    a, b = labels.array, ref.array
+    ca = np.bincount(a.ravel(), minlength=256).astype(np.int64)
+    cb = np.bincount(b.ravel(), minlength=256).astype(np.int64)
+    both = np.bincount(a.ravel()[a.ravel() == b.ravel()], minlength=256).astype(np.int64)
+    if values is None:
+        values = [lab.value for lab in labels.table] or [v for v in range(1, 256) if ca[v] or cb[v]]
+    sp = labels.geometry.spacing
+    unit = float(sp[0] * sp[1]) / 100.0 if a.shape[0] == 1 else float(np.prod(sp)) / 1000.0
+    rows = []
+    for v in values:
+        v = int(v)
+        lab = labels.table.by_value(v) or reference.table.by_value(v)
+        n = int(ca[v] + cb[v])
+        diff = (ca[v] - cb[v]) * unit
+        rows.append(LabelAgreement(v, lab.name if lab else f"label {v}", 2.0 * both[v] / n if n else None,
+                                   ca[v] * unit, cb[v] * unit, diff,
+                                   100.0 * diff / (cb[v] * unit) if cb[v] else None))
+    return rows, how

@@ -1,7 +1,9 @@
 """The label statistics dock: per label voxel count, volume (ml) or area (cm², 2-D maps such
 as DXA masks), % of the body and mean / SD of the image, from :func:`engine.stats.label_stats`;
 refreshed (debounced) after edits, copied as CSV (:func:`engine.stats.to_csv`) by a button
-or Ctrl+C."""
+or Ctrl+C. Below, when the study holds another label map of the same labels (a HIT tissue
+prediction and the scan's segmentation), the agreement of the two: Dice and volumes per
+label (:func:`engine.stats.compare_labels`)."""
 from __future__ import annotations
 
 from PySide6.QtCore import Qt, QTimer, Signal
@@ -10,7 +12,7 @@ from PySide6.QtWidgets import (QApplication, QDockWidget, QHBoxLayout, QHeaderVi
                                QTableWidget, QTableWidgetItem, QVBoxLayout, QWidget)
 
 from intus.engine.jobs import Job
-from intus.engine.stats import LabelStats, label_stats, to_csv
+from intus.engine.stats import LabelAgreement, LabelStats, compare_labels, label_stats, to_csv
 
 #: refresh this long after the last edit
 DEBOUNCE_MS = 400
@@ -18,6 +20,7 @@ DEBOUNCE_MS = 400
 SYNC_VOXELS = 4_000_000
 
 _COLUMNS = ("Label", "Voxels", "Volume (ml)", "% body", "Mean", "SD")
+_COMPARE_COLUMNS = ("Label", "Dice", "Here (ml)", "Reference (ml)", "Difference (%)")
 
 
 class _StatsTable(QTableWidget):
@@ -66,6 +69,21 @@ class StatsPanel(QDockWidget):
         self.table.setEditTriggers(QTableWidget.NoEditTriggers)
         self.table.verticalHeader().setVisible(False)
         v.addWidget(self.table, 1)
+        # the agreement with another label map of the same labels (a prediction against the
+        # scan's segmentation): Dice and volumes, engine.stats.compare_labels
+        self.comparison: list[LabelAgreement] = []
+        self.reference = None  # the label layer compared with
+        self.compare_caption = QLabel("")
+        self.compare_caption.setWordWrap(True)
+        v.addWidget(self.compare_caption)
+        self.compare_table = QTableWidget(0, len(_COMPARE_COLUMNS))
+        self.compare_table.setHorizontalHeaderLabels(list(_COMPARE_COLUMNS))
+        self.compare_table.horizontalHeader().setSectionResizeMode(QHeaderView.ResizeToContents)
+        self.compare_table.setEditTriggers(QTableWidget.NoEditTriggers)
+        self.compare_table.verticalHeader().setVisible(False)
+        v.addWidget(self.compare_table, 1)
+        self.compare_caption.hide()
+        self.compare_table.hide()
         row = QHBoxLayout()
         self.refresh_button = QPushButton("Refresh")
         self.refresh_button.clicked.connect(lambda: self.refresh(now=True))
@@ -105,6 +123,30 @@ class StatsPanel(QDockWidget):
                         if c.array.shape == layer.array.shape and c.geometry.isclose(layer.geometry, tol=1e-3)), None)
         return layer, img
 
+    def reference_layer(self, layer):
+        """The label layer to compare ``layer`` with: another label map of the same
+        dimension sharing at least two label names with it (tissues: a HIT prediction and the
+        scan's segmentation), not an overlay; a prediction is compared first with what is not
+        one (and the other way round), then with the rest, ground truth last. None if none."""
+        from ..model.layers import LabelLayer, is_truth
+
+        names = {lab.name for lab in layer.table}
+        two_d = layer.labelmap.shape[0] == 1
+        study = self.win.doc.study
+        mine = getattr(layer, "prediction", None) is not None
+        found = []
+        for i, other in enumerate(self.win.doc.layers):
+            if other is layer or not isinstance(other, LabelLayer):
+                continue
+            lm = other.labelmap
+            if (lm.shape[0] == 1) != two_d or (lm.provenance or {}).get("overlay"):
+                continue
+            if len(names & {lab.name for lab in other.table}) < 2:
+                continue
+            theirs = getattr(other, "prediction", None) is not None
+            found.append(((is_truth(other, study), theirs == mine, -i), other))
+        return min(found, key=lambda t: t[0])[1] if found else None
+
     def schedule(self) -> None:
         """Refresh once edits pause (debounced); while hidden, when shown next."""
         if self.isVisible():
@@ -124,29 +166,64 @@ class StatsPanel(QDockWidget):
         layer, img = self.target()
         if layer is None:
             self.rows, self.source = [], None
+            self.comparison, self.reference = [], None
             self._fill(None, None)
+            self._fill_comparison(None)
             return
         lm = layer.labelmap
         image = img.image if img is not None else None
+        ref = self.reference_layer(layer)
+        ref_lm = ref.labelmap if ref is not None else None
+
+        def measure(labels, reference):
+            rows = label_stats(labels, image, total=True)
+            return rows, (compare_labels(labels, reference)[0] if reference is not None else [])
+
         if now or lm.array.size <= SYNC_VOXELS:
-            self._show(label_stats(lm, image, total=True), layer, img)
+            self._show(*measure(lm, ref_lm), layer, img, ref)
             return
         from intus.engine.labels import LabelMap
 
         snap = LabelMap(lm.array.copy(), lm.geometry, lm.table, name=lm.name)
+        ref_snap = None if ref_lm is None else LabelMap(ref_lm.array.copy(), ref_lm.geometry, ref_lm.table,
+                                                        name=ref_lm.name)
 
         def fn(progress, cancel):
             progress(0.0, "label statistics")
-            return label_stats(snap, image, total=True)
+            return measure(snap, ref_snap)
 
         self._job = self.win.run_job(Job(f"statistics of {layer.name}", fn),
-                                     lambda rows: self._show(rows, layer, img), "Cannot compute statistics")
+                                     lambda out: self._show(*out, layer, img, ref), "Cannot compute statistics")
 
-    def _show(self, rows: list[LabelStats], layer, img) -> None:
+    def _show(self, rows: list[LabelStats], comparison: list[LabelAgreement], layer, img, ref=None) -> None:
         self.rows = list(rows)
+        self.comparison, self.reference = list(comparison), ref
         self.source = (layer.labelmap, img.image if img is not None else None)
         self._fill(layer, img)
+        self._fill_comparison(layer)
         self.refreshed.emit()
+
+    def _fill_comparison(self, layer) -> None:
+        ref = self.reference
+        shown = ref is not None and bool(self.comparison)
+        self.compare_caption.setVisible(shown)
+        self.compare_table.setVisible(shown)
+        self.compare_table.setRowCount(len(self.comparison) if shown else 0)
+        if not shown:
+            return
+        two_d = layer.labelmap.shape[0] == 1
+        unit = "cm²" if two_d else "ml"
+        for c, title in ((2, f"Here ({unit})"), (3, f"Reference ({unit})")):
+            self.compare_table.setHorizontalHeaderItem(c, QTableWidgetItem(title))
+        self.compare_caption.setText(f"Agreement of {layer.name} with {ref.name} (Dice, volumes)")
+        for r, a in enumerate(self.comparison):
+            cells = [f"{a.name} ({a.value})", _fmt(a.dice, 3), _fmt(a.volume_ml, 1), _fmt(a.reference_ml, 1),
+                     _fmt(a.difference_percent, 1)]
+            for c, text in enumerate(cells):
+                it = QTableWidgetItem(text)
+                if c:
+                    it.setTextAlignment(Qt.AlignRight | Qt.AlignVCenter)
+                self.compare_table.setItem(r, c, it)
 
     def _fill(self, layer, img) -> None:
         two_d = layer is not None and layer.labelmap.shape[0] == 1
