@@ -55,6 +55,7 @@ CARD_MD = "MODEL_CARD.md"
 #: registered with :func:`register_trainer` by its module, or taken as it is)
 BUILTIN: dict[str, str] = {
     "skeleton": "intus.engine.skeleton.learned_training:train_skeleton",
+    "hit": "intus.engine.hit.train:train_hit",
 }
 
 
