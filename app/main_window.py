@@ -22,7 +22,7 @@ from .editor.controller import EditorController
 from .editor.tool_panel import SegmentEditorPanel
 from .fitting.menu import install_fitting
 from .jobs import JobHandle, JobRunner
-from .model.layers import ImageLayer, Layer, layers_from_result
+from .model.layers import ImageLayer, Layer, layers_from_result, majority_space
 from .panels.layer_panel import LayerPanel
 from .panels.log_panel import LogPanel
 from .panels.stats_panel import StatsPanel
@@ -137,6 +137,12 @@ class MainWindow(QMainWindow):
         self._build_editor(recovery_dir, autosave_s)
         install_fitting(self)  # fit dock, mesh outlines on the slice views, Generate phantom
         self._build_menus_and_toolbar()
+        from .views.tools.install import install_tools
+
+        install_tools(self)  # ruler, angle, landmarks (win.tools, win.measure), Measurements dock
+        from .views.tools.handles import install_handles
+
+        install_handles(self)  # drag handles on a skeleton prediction (win.handles), undo shared with the editor
         self.setAcceptDrops(True)
         self.set_document(self.doc)
         self.resizeDocks([self.layer_panel], [330], Qt.Horizontal)
@@ -277,7 +283,8 @@ class MainWindow(QMainWindow):
         self.act_save_study_as = act("Save study &as…", self.save_study_as, "Ctrl+Shift+S",
                                      "Save the study into another folder")
         self.act_export_report = act("Export &report…", lambda: self.export_report(), None,
-                                     "Write the study's report (PDF, de-identified): numbers, figures, provenance")
+                                     "Write the study's report (PDF, optionally HTML; de-identified unless "
+                                     "asked): numbers, figures, provenance")
         self.act_demo = act("Generate &demo study…", self.generate_demo, None, "Write and open the demo study")
         self.act_quit = act("&Quit", self.close, "Ctrl+Q")
         self.act_reset = act("&Reset view", self.reset_view, "R", "Reset zoom, pan and window/level")
@@ -402,12 +409,16 @@ class MainWindow(QMainWindow):
         self.layer_panel.set_layers(doc.layers)
         if hasattr(self, "fit_panel"):
             self.fit_panel.set_document(doc)
+        if hasattr(self, "measure"):
+            self.measure.set_model(doc.measurements)
+        if hasattr(self, "handles"):
+            self.handles.forget()  # corrections of the previous study cannot be undone in this one
         self.predictor_door.picks.clear()  # input choices are per study
         has_volume = not doc.volume.empty or bool(doc.layers.meshes())
         has_dxa = not doc.dxa.empty
         self.tabs.setTabVisible(0, has_volume or not has_dxa)
         self.tabs.setTabVisible(1, has_dxa)
-        self.tabs.setCurrentIndex(1 if has_dxa else 0)
+        self.tabs.setCurrentIndex(1 if has_dxa and majority_space(doc.layers, doc.study) == "dxa" else 0)
         self.dxa_combo.setEnabled(has_dxa)
         self.act_dxa_cycle.setEnabled(has_dxa)
         st = doc.study
@@ -530,9 +541,13 @@ class MainWindow(QMainWindow):
 
         def added(st, layers) -> None:
             doc = self.doc.study
-            if doc.dxa is None and st.dxa is not None:
+            took_dxa = doc.dxa is None and st.dxa is not None
+            if took_dxa:
                 doc.dxa = st.dxa
             doc.fits += [f for f in st.fits if f not in doc.fits]
+            for m in st.measurements:  # DXA ones only with their DXA scan
+                if m.space != "dxa" or took_dxa:
+                    self.doc.measurements.add(m)
             self._add_recent(p)
             log.info("added %s to %s: %d layer(s)", p.name, doc.name, len(layers))
 
@@ -616,19 +631,24 @@ class MainWindow(QMainWindow):
 
     def export_report(self, path: str | Path | None = None, *, identify: bool = False, html: bool = False) -> Any:
         """File > Export report: the open study's report (:func:`intus.engine.report.export_report`,
-        de-identified unless ``identify``) as a PDF at ``path`` (asked for when not given), as a job
-        (its handle; ``None`` when the dialog is cancelled)."""
+        de-identified unless ``identify``) as a PDF at ``path``, with HTML beside it when ``html``,
+        as a job (its handle; ``None`` when the dialog is cancelled). Without ``path`` a dialog
+        asks for the file and both options (:class:`app.dialogs.ReportDialog`; identify off)."""
         from intus.engine.report import report_job
 
         if path is None:
-            path, _ = QFileDialog.getSaveFileName(self, "Export report", "report.pdf", "PDF (*.pdf)")
-            if not path:
+            from . import dialogs
+
+            opts = dialogs.ask_report_options(self, str(Path(self._last_dir()) / "report.pdf"))
+            if opts is None:
                 return None
+            path, identify, html = opts["path"], opts["identify"], opts["html"]
         snap = self.doc.snapshot()
         if snap.root is None:
             snap.root = self.doc.study.root
         return self.run_job(report_job(snap, Path(path), identify=identify, html=html),
-                            lambda written: self.statusBar().showMessage(f"Report written to {written['pdf']}", 5000),
+                            lambda written: self.statusBar().showMessage(
+                                "Report written to " + ", ".join(str(p) for p in written.values()), 5000),
                             "Cannot export the report")
 
     def save_study_as(self, folder: str | Path | None = None, *, wait: bool = False) -> Any:
@@ -1109,6 +1129,8 @@ class MainWindow(QMainWindow):
             return
         self._closing = True
         self.editor.shutdown()
+        if hasattr(self, "tools"):
+            self.tools.shutdown()
         self.runner.cancel_all()
         self.runner.wait(5000)
         self.log_panel.detach()

@@ -71,6 +71,9 @@ class Study:
     view: dict[str, Any] = field(default_factory=dict)
     root: Path | None = None
     warnings: list[str] = field(default_factory=list)
+    #: rulers, angles and landmark points (:class:`engine.measurements.Measurement`, LPS mm),
+    #: saved in the manifest's ``"measurements"`` list
+    measurements: list = field(default_factory=list)
 
     @property
     def is_empty(self) -> bool:
@@ -194,6 +197,7 @@ class Study:
             "files": self.files,
             "provenance": self.provenance,
             "view": self.view,
+            "measurements": _measurements_to_manifest(self.measurements),
         }
 
     @classmethod
@@ -235,6 +239,10 @@ class Study:
                  files=_manifest_dict(manifest, "files", path),
                  provenance=_manifest_dict(manifest, "provenance", path),
                  view=_manifest_dict(manifest, "view", path))
+        if manifest.get("measurements"):
+            from .measurements import from_manifest
+
+            st.measurements = from_manifest(manifest["measurements"], path)
         for it in items.get("images") or []:
             img = read_image(_item_path(root, it, "path", path))
             img.name, img.modality = str(it.get("name", img.name)), str(it.get("modality", img.modality))
@@ -277,6 +285,14 @@ class Study:
 
 
 
+
+
+def _measurements_to_manifest(ms: list) -> list:
+    if not ms:
+        return []
+    from .measurements import to_manifest
+
+    return to_manifest(ms)
 
 
 def _manifest_dict(manifest: dict, key: str, path: Path) -> dict:

@@ -8,7 +8,8 @@ from typing import Any
 from intus.engine.jobs import CancelToken, Progress, no_progress
 from intus.engine.study import Study
 
-from .layers import COLORMAPS, ImageLayer, LabelLayer, Layer, LayerList, MeshLayer, Signal, layers_from_result, layers_from_study
+from .layers import (COLORMAPS, LABEL_STYLES, ImageLayer, LabelLayer, Layer, LayerList, MeshLayer, Signal,
+                     layers_from_result, layers_from_study)
 from .layers import MeshGroupLayer, prepare_drawing
 from .scene import GridScene
 
@@ -36,6 +37,11 @@ class Document:
     changed: Signal = field(default_factory=Signal, repr=False)
 
     def __post_init__(self) -> None:
+        from intus.engine.measurements import Measurements
+
+        #: rulers, angles, landmarks: the study's list, changed in place, with undo / redo
+        self.measurements = Measurements(self.study.measurements)
+        self.measurements.listeners.append(lambda _m: self.mark_modified())
         self.layers.added.connect(lambda _l, _i: self.mark_modified())
         self.layers.removed.connect(lambda _l: self.mark_modified())
         self.layers.layer_changed.connect(self._on_layer_changed)
@@ -98,7 +104,8 @@ class Document:
             p.keep = lambda obj, kept=frozenset(kept): id(obj) in kept
         st.view = {"layers": [layer_view(layer) for layer in self.layers]}
         return Study(st.name, list(images), copies, list(meshes), st.dxa, list(st.fits), list(preds),
-                     dict(st.files), dict(st.provenance), dict(st.view), st.root)
+                     dict(st.files), dict(st.provenance), dict(st.view), st.root,
+                     measurements=list(st.measurements))
 
     @classmethod
     def empty(cls) -> "Document":
@@ -171,7 +178,7 @@ def build_document(study: Study, progress: Progress | None = None,
 
 
 #: what :func:`layer_view` keeps of each kind of layer, beside kind, name, visible, opacity
-VIEW_ATTRS = {"image": ("colormap", "window", "level"), "labels": ("hidden",), "mesh": ("outline",)}
+VIEW_ATTRS = {"image": ("colormap", "window", "level"), "labels": ("hidden", "style"), "mesh": ("outline",)}
 
 
 def layer_view(layer: Layer) -> dict[str, Any]:
@@ -212,7 +219,8 @@ def apply_view(layers: list[Layer], view: dict[str, Any]) -> list[Layer]:
                 if a not in entry:
                     continue
                 v = entry[a]
-                if a == "colormap" and v not in COLORMAPS or a == "window" and not float(v) > 0:
+                if (a == "colormap" and v not in COLORMAPS or a == "window" and not float(v) > 0
+                        or a == "style" and v not in LABEL_STYLES):
                     continue
                 setattr(layer, a, frozenset(int(x) for x in v) if a == "hidden" else
                         float(v) if a in ("window", "level") else bool(v) if a == "outline" else str(v))
@@ -223,8 +231,8 @@ def apply_view(layers: list[Layer], view: dict[str, Any]) -> list[Layer]:
 
 def study_layers(study: Study, progress: Progress | None = None,
                  cancel: CancelToken | None = None) -> list[Layer]:
-    """Layers for every item of ``study`` (:func:`layers_from_study`), its latest fitted body
-    (its mesh, and its agreement with a DXA scan) and its predictions
+    """Layers for every item of ``study`` (:func:`layers_from_study`), its fitted bodies side
+    by side (each one's mesh, and its agreement with a DXA scan) and its predictions
     (:func:`prediction_layers`). Heavy for DXA fits: run it in a job."""
     layers = layers_from_study(study)
     if study.fits:

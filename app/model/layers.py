@@ -92,7 +92,8 @@ def _same(a: Any, b: Any) -> bool:
 class ImageLayer(Layer):
     """A scalar image drawn through a window/level and a colour map.
 
-    ``role`` is ``"volume"``, ``"dxa_bone"`` or ``"dxa_soft"``. ``window``/``level`` are in
+    ``role`` is ``"volume"``, ``"dxa_bone"`` or ``"dxa_soft"`` (or a predictor's overlay:
+    ``"overlay"``, ``"dxa_overlay"``, :func:`result_image_layer`). ``window``/``level`` are in
     the image's intensity units.
     """
 
@@ -161,6 +162,10 @@ class ImageLayer(Layer):
         return (self.level - self.window / 2.0, self.level + self.window / 2.0)
 
 
+#: how a label map layer can be drawn in the slice views
+LABEL_STYLES = ("filled", "outline")
+
+
 class LabelLayer(Layer):
     """A label map drawn with its table colours; value 0 is transparent.
 
@@ -169,7 +174,7 @@ class LabelLayer(Layer):
     """
 
     kind = "labels"
-    _watched = Layer._watched + ("hidden", "table", "modified")
+    _watched = Layer._watched + ("hidden", "table", "modified", "style")
 
     def __init__(self, labelmap: LabelMap, *, visible: bool = True, opacity: float = 0.5,
                  space: str | None = None) -> None:
@@ -186,6 +191,9 @@ class LabelLayer(Layer):
         self.table = table
         self.hidden: frozenset[int] = frozenset()
         self.modified = False
+        #: how the slice views draw it: ``"filled"`` (at the layer opacity) or ``"outline"``
+        #: (each label's one-pixel edge, opaque); one of :data:`LABEL_STYLES`
+        self.style = "filled"
 
     @property
     def geometry(self) -> Geometry:
@@ -212,6 +220,22 @@ class LabelLayer(Layer):
         if self.hidden:
             a[list(self.hidden)] = 0
         return a
+
+
+def legend_entries(layer: Layer) -> list[tuple[str, tuple[int, int, int]]]:
+    """``(label name, RGB)`` of the labels a view's legend lists for ``layer``: an agreement
+    map (a label map whose provenance method or name says "agreement": a fitted body against
+    the DXA skin mask, a skeleton against the bone mask), its labels not hidden; else []."""
+    lm = getattr(layer, "labelmap", None)
+    if lm is None:
+        return []
+    method = str((lm.provenance or {}).get("method", "")) if isinstance(lm.provenance, dict) else ""
+    if "agreement" not in method.lower() and not layer.name.lower().endswith("agreement"):
+        return []
+    hidden = getattr(layer, "hidden", frozenset())
+    present = getattr(layer, "present", None)
+    return [(lab.name, tuple(lab.color)) for lab in layer.table  # type: ignore[attr-defined]
+            if lab.value not in hidden and (not present or lab.value in present)]
 
 
 #: mesh names that get their outline drawn in the slice views by default (bones, fitted bodies)
@@ -400,8 +424,48 @@ def _sample(a: NDArray, max_values: int = 1_000_000) -> NDArray:
     return flat[::step]
 
 
+#: meshes of phantom studies written before their provenance listed the truth layers
+PHANTOM_TRUTH_MESHES = ("Body (MRI)", "Bones (MRI)")
+
+
+def is_truth(layer: Layer, study: Study | None = None) -> bool:
+    """Whether ``layer`` shows ground truth: its name says "truth", its label map's
+    provenance says "ground truth", or ``study`` lists it in ``provenance["truth_layers"]``
+    (a phantom; older phantoms, whose ``files`` hold ``truth_phantom``: their body and
+    bones meshes)."""
+    if "truth" in layer.name.lower():
+        return True
+    lm = getattr(layer, "labelmap", None)
+    if lm is not None and "ground truth" in str((lm.provenance or {}).get("method", "")).lower():
+        return True
+    if study is None or layer.kind not in ("labels", "mesh"):
+        return False
+    prov = study.provenance if isinstance(study.provenance, dict) else {}
+    listed = prov.get("truth_layers")
+    if isinstance(listed, list):
+        return layer.name in listed
+    return layer.kind == "mesh" and "truth_phantom" in (study.files or {}) and layer.name in PHANTOM_TRUTH_MESHES
+
+
+def majority_space(layers: Any, study: Study | None = None) -> str:
+    """``"volume"`` or ``"dxa"``: where most of a study's own data lies, the view it opens
+    on. Counted: images (a DXA bone / soft pair is one scan), label maps and meshes, not
+    ground truth (:func:`is_truth`); a tie goes to the volume (an MRI holds far more)."""
+    count = {"volume": 0, "dxa": 0}
+    for layer in layers:
+        if is_truth(layer, study) or getattr(layer, "role", "") == "dxa_soft":
+            continue
+        space = getattr(layer, "space", "volume")
+        count["dxa" if space == "dxa" else "volume"] += 1
+    return "dxa" if count["dxa"] > count["volume"] else "volume"
+
+
 def layers_from_study(study: Study) -> LayerList:
-    """Layers for every item of ``study``: images, the DXA pair, label maps, meshes."""
+    """Layers for every item of ``study``: images, the DXA pair, label maps, meshes. Ground
+    truth (:func:`is_truth`) starts hidden, its meshes in the truth colour
+    (:data:`engine.colours.TRUTH`); a study's saved layer display overrides both."""
+    from intus.engine.colours import TRUTH
+
     layers = LayerList()
     for img in study.images:
         layers.append(ImageLayer(img))
@@ -412,6 +476,11 @@ def layers_from_study(study: Study) -> LayerList:
         layers.append(LabelLayer(lab))
     for m in study.meshes:
         layers.append(MeshLayer(m))
+    for layer in layers:
+        if is_truth(layer, study):
+            layer.visible = False
+            if layer.kind == "mesh":
+                layer.color = TRUTH
     return layers
 
 
@@ -424,10 +493,26 @@ def dxa_layers(dxa: DxaScan) -> list[ImageLayer]:
     return [bone, soft]
 
 
+def result_image_layer(image: Image) -> ImageLayer:
+    """The layer of an image a predictor returned. ``image.metadata["display"]`` (optional,
+    a dict) styles it as an overlay: ``colormap`` (one of :data:`COLORMAPS`), ``opacity``
+    (0..1), ``visible`` (default True) and ``space`` (``"dxa"``: drawn over the DXA, e.g. a
+    projected thickness map); such overlays take the role ``"overlay"`` / ``"dxa_overlay"``
+    (not a scan of the study)."""
+    hint = image.metadata.get("display") if isinstance(image.metadata, dict) else None
+    if not isinstance(hint, dict):
+        return ImageLayer(image)
+    cmap = hint.get("colormap") if hint.get("colormap") in COLORMAPS else "gray"
+    opacity = min(max(float(hint.get("opacity", 1.0)), 0.0), 1.0)
+    role = "dxa_overlay" if hint.get("space") == "dxa" else "overlay"
+    return ImageLayer(image, role=role, colormap=cmap, opacity=opacity, visible=bool(hint.get("visible", True)))
+
+
 def layers_from_result(result: Any) -> list[Layer]:
     """Layers for every mesh, label map or image found in a predictor result (nested
     dicts, lists and tuples are searched). A list or tuple of several meshes becomes one
-    :class:`MeshGroupLayer` named after its key (``bone_meshes`` -> "bone meshes")."""
+    :class:`MeshGroupLayer` named after its key (``bone_meshes`` -> "bone meshes"); images
+    go through :func:`result_image_layer` (overlay hints)."""
     out: list[Layer] = []
 
     def walk(v: Any, bones: bool = False, key: str = "meshes") -> None:
@@ -438,7 +523,7 @@ def layers_from_result(result: Any) -> list[Layer]:
         elif isinstance(v, LabelMap):
             out.append(LabelLayer(v))
         elif isinstance(v, Image):
-            out.append(ImageLayer(v))
+            out.append(result_image_layer(v))
         elif isinstance(v, dict):
             for k, x in v.items():
                 walk(x, bones or "bone" in str(k).lower(), str(k))

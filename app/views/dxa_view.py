@@ -5,11 +5,13 @@ from __future__ import annotations
 
 from PySide6.QtWidgets import QHBoxLayout, QWidget
 
+from intus.engine.colours import DXA_CROSSHAIR, unit
+
 from ..model.scene import GridScene
 from .slice_view import SliceView
 
 DXA_MODES = ("bone", "soft", "side")
-DXA_CROSS_COLOR = (0.35, 0.8, 0.95)
+DXA_CROSS_COLOR = unit(DXA_CROSSHAIR)  # engine.colours: apart from the agreement maps and outlines
 DXA_MODE_TITLES = {"bone": "Bone", "soft": "Soft tissue", "side": "Side by side"}
 
 

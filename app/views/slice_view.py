@@ -23,15 +23,18 @@ from vtkmodules.vtkFiltersSources import vtkLineSource
 from vtkmodules.vtkRenderingCore import (vtkActor, vtkImageActor, vtkPolyDataMapper, vtkRenderer,
                                          vtkTextActor)
 
-from ..model.layers import ImageLayer, Layer
-from ..model.render.compose import ImagePlane, LabelPlane, colormap_lut, compose
+from intus.engine.colours import CROSSHAIR, unit
+
+from ..model.layers import ImageLayer, Layer, legend_entries
+from ..model.render.compose import ImagePlane, LabelPlane, colormap_lut, compose, label_edges
 from ..model.render.planes import EDGE_LETTERS, SLICE_AXIS, Plane
 from ..model.render.slice_cache import SliceCache
 from ..model.scene import CursorMoved, DataChanged, GridScene, LayerChanged, ReferenceChanged, SceneEvent
 from .base import VtkView
 
-#: colour of each orientation (3D Slicer habit): its crosshair line in the other views
-VIEW_COLORS = {"axial": (0.93, 0.33, 0.31), "coronal": (0.43, 0.75, 0.35), "sagittal": (0.93, 0.84, 0.31)}
+#: colour of each orientation: its crosshair line in the other views (3D Slicer's red and
+#: green, blue for sagittal: yellow is the fat label's, :mod:`engine.colours`)
+VIEW_COLORS = {o: unit(rgb) for o, rgb in CROSSHAIR.items()}
 _OTHER = {"axial": ("sagittal", "coronal"), "coronal": ("sagittal", "axial"), "sagittal": ("coronal", "axial")}
 DRAG_THRESHOLD_PX = 4
 
@@ -117,10 +120,42 @@ class SliceView(VtkView):
             self._texts[key] = t
         for key, letter in zip(("left", "right", "bottom", "top"), EDGE_LETTERS[orientation]):
             self._texts[key].SetInput(letter)
+        #: the legend (lower right) of the agreement maps drawn: one line per label, in its colour
+        self.legend: list[vtkTextActor] = []
+        self._legend_shown: list[tuple[str, tuple[int, int, int]]] = []
         if scene is not None:
             self.set_scene(scene)
         else:
             self._refresh_all()
+
+    def _update_legend(self, entries: list[tuple[str, tuple[int, int, int]]]) -> None:
+        """Show ``entries`` ((name, RGB) of the agreement maps' labels) as the legend: each
+        name in its label's colour on a dark box, stacked up from the lower right."""
+        if entries == self._legend_shown:
+            return
+        self._legend_shown = list(entries)
+        while len(self.legend) < len(entries):
+            t = vtkTextActor()
+            t.GetPositionCoordinate().SetCoordinateSystemToNormalizedViewport()
+            tp = t.GetTextProperty()
+            tp.SetFontSize(13)
+            tp.BoldOn()
+            tp.SetJustification(2)
+            tp.SetVerticalJustification(0)
+            tp.SetBackgroundColor(0.0, 0.0, 0.0)
+            tp.SetBackgroundOpacity(0.7)
+            t.PickableOff()
+            self.renderer.AddViewProp(t)
+            self.legend.append(t)
+        for n, t in enumerate(self.legend):
+            if n < len(entries):
+                name, rgb = entries[len(entries) - 1 - n]  # the first entry on top
+                t.SetInput(f" {name} ")
+                t.GetTextProperty().SetColor(*unit(rgb))
+                t.SetPosition(0.99, 0.06 + 0.055 * n)
+                t.SetVisibility(True)
+            else:
+                t.SetVisibility(False)
 
     # -- scene ------------------------------------------------------------------------------
     def set_scene(self, scene: GridScene | None) -> None:
@@ -242,12 +277,18 @@ class SliceView(VtkView):
             if layer.kind == "image":
                 lo, hi = layer.limits  # type: ignore[attr-defined]
                 planes.append(ImagePlane(data, lo, hi, colormap_lut(layer.colormap), layer.opacity))  # type: ignore[attr-defined]
+            elif getattr(layer, "style", "filled") == "outline":  # each label's edge only, opaque
+                alphas = layer.alphas()  # type: ignore[attr-defined]
+                alphas[alphas > 0] = 255
+                planes.append(LabelPlane(label_edges(data), layer.colors(), alphas))  # type: ignore[attr-defined]
             else:
                 planes.append(LabelPlane(data, layer.colors(), layer.alphas()))  # type: ignore[attr-defined]
         for fn in self.overlays:
             extra = fn(self)
             if extra is not None:
                 planes.append(extra)
+        self._update_legend([e for layer in members if layer.visible and layer.opacity > 0.0
+                             for e in legend_entries(layer)])
         if rect is None:
             compose(planes, self._rgba)
         else:

@@ -13,7 +13,8 @@ result kind, e.g. OSSO or HIT predictions, is one more builder in :data:`SECTION
   (:func:`engine.stats.label_stats`), and maps on one grid side by side with their difference
   and Dice;
 * ``skeleton``: segment lengths, breadths and joint centres of a skeleton prediction, and its
-  bones projected on the DXA against the bone mask (Dice, IoU, Hausdorff distance);
+  bones projected on the DXA against the bone mask (Dice, IoU, Hausdorff distance), and the
+  corrections made by hand (:func:`corrections_table`; also a row under provenance);
 * ``quality``: each fit's metrics and the flags raised;
 * ``provenance``: Intus version, methods, parameters, model files with SHA-256.
 
@@ -328,6 +329,30 @@ def skeleton_measures(joints: Mapping[str, Any]) -> tuple[dict[str, float], dict
     return seg, br
 
 
+def _point(v: Any) -> str:
+    return ", ".join(fmt(float(x), 1) for x in v)
+
+
+def corrections_table(name: str, p: Mapping[str, Any]) -> Table | None:
+    """The "Corrections" table of a skeleton prediction corrected by hand (its result's
+    ``corrections``: :mod:`engine.skeleton.correct`), or None when it has none: each moved
+    joint or landmark, where the prediction had it and where it was put (LPS mm), the
+    distance moved (mm) and when (UTC)."""
+    rows = []
+    for c in p.get("corrections") or []:
+        if not isinstance(c, Mapping) or "name" not in c or "target_mm" not in c:
+            continue
+        to = np.asarray(c["target_mm"], float)
+        fr = None if c.get("from_mm") is None else np.asarray(c["from_mm"], float)
+        rows.append([str(c["name"]), _point(fr) if fr is not None else "-", _point(to),
+                     fmt(float(np.linalg.norm(to - fr))) if fr is not None else "-", str(c.get("time", ""))])
+    if not rows:
+        return None
+    return Table(f"{name}: corrections", ["Point", "Predicted (mm)", "Moved to (mm)", "Moved (mm)", "Time (UTC)"],
+                 rows, note="Joint centres and bony landmarks moved by hand; the skeleton's pose and learned "
+                            "shape were solved again with these points held (LPS mm).")
+
+
 def skeleton_section(ctx: ReportContext) -> Section | None:
     if not ctx.predictions:
         return None
@@ -341,6 +366,10 @@ def skeleton_section(ctx: ReportContext) -> Section | None:
         sec.tables.append(Table(f"{name}: joint centres", ["Joint", "x (mm)", "y (mm)", "z (mm)"],
                                 [[k] + [fmt(float(c)) for c in np.asarray(v, float)]
                                  for k, v in sorted(p["joint_centres"].items())], note="LPS mm."))
+        corr = corrections_table(name, p)
+        if corr is not None:
+            sec.tables.append(corr)
+            sec.values.setdefault("corrections", {})[name] = list(p.get("corrections") or [])
         sil = bone_silhouette(ctx, p)
         if sil is not None:
             _, bone, src = dxa_masks_of(ctx, ctx.study.dxa)
@@ -427,6 +456,10 @@ def provenance_section(ctx: ReportContext) -> Section:
             methods.append([lab.name, "segmentation", _short(prov)])
     for p in ctx.predictions:
         methods.append([str(p.get("name", "skeleton")), f"predictor {p.get('predictor', 'skel')}", _short(p.get("settings", {}))])
+        corr = [str(x.get("name")) for x in p.get("corrections") or [] if isinstance(x, Mapping)]
+        if corr:
+            methods.append([str(p.get("name", "skeleton")), "corrected by hand (point constraints, pose and "
+                            "learned shape solved again)", f"{len(corr)} point(s): {', '.join(corr)}"])
     files = [[label, f.name, sha256_file(f)] for label, f in _model_files(ctx)]
     tables = [Table("Software", ["Item", "Value"], rows)]
     if methods:

@@ -15,6 +15,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from ..colours import FIT, unit
 from .model import Figure
 
 if TYPE_CHECKING:
@@ -67,9 +68,8 @@ def dxa_figures(ctx: "ReportContext", skin: np.ndarray, regions: Any) -> list[Fi
     ny, nx = bone.shape
     xs, ys = (np.arange(nx) + 0.5) * sc, (np.arange(ny) + 0.5) * sr  # pixel centres, mm
     if regions is not None:
-        for i in range(1, int(regions.region_map.max()) + 1):
-            ax.contour(xs, ys, (regions.region_map == i).astype(float), levels=[0.5], colors="#ffb000",
-                       linewidths=0.6)
+        for line in list(regions.lines) + list(regions.outline):  # sub-pixel polylines (row, column)
+            ax.plot((line[:, 1] + 0.5) * sc, (line[:, 0] + 0.5) * sr, "-", color="#ffb000", linewidth=0.6)
         for key, colour in (("Android", "#00c8ff"), ("Gynoid", "#ff40c0")):
             m = regions.masks[key]
             if m.any():
@@ -81,8 +81,9 @@ def dxa_figures(ctx: "ReportContext", skin: np.ndarray, regions: Any) -> list[Fi
         handles.append(Patch(edgecolor="#ffb000", facecolor="none", label="region lines"))
     if res is not None and "agreement" in ctx.cache:
         model = (ctx.cache["agreement"] & 1).astype(float)
-        ax.contour(xs, ys, model, levels=[0.5], colors="#30a0ff", linewidths=0.7)
-        handles.append(Patch(edgecolor="#30a0ff", facecolor="none", label="fitted body outline"))
+        fit_rgb = unit(FIT)  # the fitted body's colour in the viewer too (engine.colours)
+        ax.contour(xs, ys, model, levels=[0.5], colors=[fit_rgb], linewidths=0.7)
+        handles.append(Patch(edgecolor=fit_rgb, facecolor="none", label="fitted body outline"))
     for p in ctx.predictions:
         pts = np.array([np.asarray(v, float) for v in p["joint_centres"].values()])
         if len(pts):
