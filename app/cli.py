@@ -123,10 +123,26 @@ def cmd_fit(args: argparse.Namespace) -> int:
         require_stated_spacing(study, "fit the body model")
     result = fit_input(study, kind=args.kind, progress=Progress(_progress(args, "fit")), cancel=CancelToken())
     result.save(Path(args.out))
-    out = {"out": str(args.out), **result.metrics}
+    out = {"out": str(args.out), **result.metrics, "landmarks": _write_fit_landmarks(result, Path(args.out))}
     _emit(args, out, lambda d: "\n".join([f"{d['kind']} fit written to {d['out']}"]
                                          + [f"  {k}: {v}" for k, v in d.items() if k not in ("out", "kind")]))
     return 0
+
+
+def _write_fit_landmarks(result: Any, folder: Path) -> list[str]:
+    """The fitted body's landmark joints as ``landmarks.json`` and ``landmarks.csv`` in the fit
+    folder (LPS mm; the files File > Export > landmarks writes: ``write_points`` of
+    ``fit_landmarks``); none, with a note on stderr, for a fit that has no landmarks."""
+    from intus.engine.errors import IntusError
+    from intus.engine.fitting.base import fit_landmarks
+    from intus.engine.skeleton.export import write_points
+
+    try:
+        points = fit_landmarks(result.fit)
+    except IntusError as e:
+        sys.stderr.write(f"intus: no landmarks file: {e}\n")
+        return []
+    return [str(write_points(points, folder / f"landmarks.{ext}")) for ext in ("json", "csv")]
 
 
 def cmd_predict(args: argparse.Namespace) -> int:
@@ -148,6 +164,8 @@ def cmd_predict(args: argparse.Namespace) -> int:
         settings["model"] = str(args.model)
     if args.skeleton is not None:  # shorthand of --setting skeleton=learned|rules
         settings["skeleton"] = args.skeleton
+    if args.grid is not None:  # shorthand of --setting grid=mri|mm (hit)
+        settings["grid"] = args.grid.lower()
     result, written = predict_to_folder(args.name, inputs, Path(args.out), _progress(args, args.name),
                                         registry, settings)
     out = {"out": str(args.out), "predictor": args.name, "files": written,
@@ -161,7 +179,8 @@ def cmd_phantom(args: argparse.Namespace) -> int:
     from intus.engine.phantom.generate import generate
 
     studies = generate(Path(args.out), seed=args.seed, sex=args.sex, count=args.count,
-                       progress=Progress(_progress(args, "phantom")), cancel=CancelToken())
+                       progress=Progress(_progress(args, "phantom")), cancel=CancelToken(),
+                       pose=getattr(args, "pose", None))
     result = {
         "out": str(args.out),
         "seed": args.seed,
@@ -239,6 +258,8 @@ def cmd_train(args: argparse.Namespace) -> int:
     from intus.engine.training import run_training
 
     options = parse_key_values(args.option, "--option")
+    if getattr(args, "studies", None):  # positional STUDIES (e.g. intus train hit S1 S2 --out M)
+        options["studies"] = [str(Path(s)) for s in args.studies]
     res = run_training(args.name, out=args.out, data=args.data, seed=args.seed, threads=args.threads,
                        progress=Progress(_progress(args, f"train {args.name}")), cancel=CancelToken(),
                        options=options, command=_train_command(args))
@@ -266,7 +287,8 @@ def _train_command(args: argparse.Namespace) -> str:
     """The ``intus train`` command line that reproduces this training (for the model card)."""
     import shlex
 
-    parts = ["intus", "train", args.name, "--seed", str(args.seed), "--threads", str(args.threads)]
+    parts = ["intus", "train", args.name, *[str(s) for s in getattr(args, "studies", None) or []],
+             "--seed", str(args.seed), "--threads", str(args.threads)]
     for flag, value in (("--data", args.data), ("--out", args.out)):
         if value is not None:
             parts += [flag, str(value)]
@@ -313,15 +335,17 @@ def build_parser() -> argparse.ArgumentParser:
 
     ft = sub.add_parser("fit", help="fit the body model to a DXA scan, an MRI volume or a surface mesh")
     ft.add_argument("path", help="study, DXA, MRI (DICOM / NIfTI) or mesh (PLY / OBJ / STL)")
-    ft.add_argument("--out", required=True, help="folder for the fit (parameters, mesh, metrics)")
+    ft.add_argument("--out", required=True,
+                    help="folder for the fit (parameters, mesh, metrics, landmarks.json / .csv in LPS mm)")
     ft.add_argument("--kind", choices=("dxa", "mri", "mesh"), help="which fit (default: by input)")
     ft.add_argument("--spacing", type=float, nargs=2, metavar=("ROW_MM", "COL_MM"), help=SPACING_HELP)
     _output_args(ft)
     ft.set_defaults(func=cmd_fit)
 
-    pr = sub.add_parser("predict", help="run a predictor (e.g. skel) on a fitted body")
-    pr.add_argument("name", help="predictor name (see the Predictors menu; e.g. skel)")
-    pr.add_argument("input", help="its input, e.g. a fit folder written by 'intus fit'")
+    pr = sub.add_parser("predict", help="run a predictor (skel on a fitted body, osso on a DXA scan)")
+    pr.add_argument("name", help="predictor name (see the Predictors menu; e.g. skel, osso)")
+    pr.add_argument("input", help="its input, e.g. a fit folder written by 'intus fit' (skel), "
+                    "a DXA pair, two-frame DICOM or study folder (osso)")
     pr.add_argument("--out", required=True, help="folder for the prediction's files")
     pr.add_argument("--setting", action="append", metavar="KEY=VALUE",
                     help="a setting the predictor declares (repeatable), e.g. model_file=skel_male.pkl")
@@ -331,6 +355,8 @@ def build_parser() -> argparse.ArgumentParser:
                     "(e.g. written by 'intus train NAME') for a predictor that declares a 'model' setting")
     pr.add_argument("--skeleton", choices=("learned", "rules"), help="the same as --setting skeleton=...: for "
                     "skel, the skeleton learned from ANSUR II (default) or the rule-based placement")
+    pr.add_argument("--grid", choices=("MRI", "mri", "mm"), help="the same as --setting grid=...: for hit, "
+                    "predict on the MRI's grid (default) or on a mm grid around the body (spacing_mm, 2 mm)")
     _output_args(pr)
     pr.set_defaults(func=cmd_predict)
 
@@ -339,6 +365,8 @@ def build_parser() -> argparse.ArgumentParser:
     ph.add_argument("--seed", type=int, default=0)
     ph.add_argument("--sex", choices=("female", "male"), help="default: drawn 50/50")
     ph.add_argument("--count", type=int, default=1, help="number of subjects")
+    ph.add_argument("--pose", choices=("random",), default=None,
+                    help="pose each subject at random (arms out, legs apart, head turned); default: lying")
     _output_args(ph)
     ph.set_defaults(func=cmd_phantom)
 
@@ -373,7 +401,9 @@ def build_parser() -> argparse.ArgumentParser:
     bt.set_defaults(func=cmd_batch)
 
     tr = sub.add_parser("train", help="train a model (e.g. skeleton) and write it with its model card")
-    tr.add_argument("name", help="trainer name (e.g. skeleton)")
+    tr.add_argument("name", help="trainer name (e.g. skeleton, hit)")
+    tr.add_argument("studies", nargs="*", metavar="STUDIES", help="training studies, for trainers that take "
+                    "several (hit: folders with an MRI, a tissue label map and a body fit; default: phantoms)")
     tr.add_argument("--data", metavar="PATH", help="training data (default: the trainer's own)")
     tr.add_argument("--out", metavar="DIR", help="folder for the weights and the model card "
                     "(default: the trainer's own)")

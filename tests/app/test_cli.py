@@ -150,6 +150,14 @@ def test_fit_on_a_dxa_scan_saves_the_fit_and_prints_metrics(tmp_path):
     back = BodyFitResult.load(tmp_path / "fit")
     assert back.metrics["iou"] == pytest.approx(d["iou"])
     assert len(back.mesh.vertices) > 10000
+    from intus.engine.fitting.base import fit_landmarks  # the landmarks file, as File > Export writes it
+    from intus.engine.skeleton.export import read_points
+
+    want = fit_landmarks(back.fit)
+    assert d["landmarks"] == [str(tmp_path / "fit" / f"landmarks.{e}") for e in ("json", "csv")]
+    for e in ("json", "csv"):
+        got = read_points(tmp_path / "fit" / f"landmarks.{e}")
+        assert list(got) == list(want) and all(np.allclose(got[k], want[k], atol=1e-3) for k in want)
     # the skel predictor runs on that fit folder and exports an OpenSim model
     r = intus("predict", "skel", str(tmp_path / "fit"), "--out", str(tmp_path / "skel"), "--json")
     assert r.returncode == 0, r.stderr
