@@ -4,6 +4,14 @@ Both images are :class:`~engine.image.Image` with one slice on the same grid: an
 orthographic projection along the anterior-posterior axis, so the image column axis
 points to the patient's Left (+x), the row axis Inferior (-z) and the normal Posterior
 (+y) for a standard coronal scan.
+
+Depth convention: the projection has no depth, so the geometry's origin fixes only where the
+image plane lies along A-P. Intus takes that plane as the supine body's mid-depth (the
+plane halfway between its most anterior and most posterior skin): the phantom renderer
+(:func:`engine.phantom.generate.render_dxa`) puts it there and the DXA body fit
+(:func:`engine.fitting.dxa.fit_dxa`) centres the fitted skin's A-P extent on it. Scanner
+files record no table height; for them the A-P position of everything placed from a DXA
+is relative to this plane.
 """
 from __future__ import annotations
 

@@ -24,6 +24,14 @@ limbs and trunk, and a world translation::
   mid-thighs (A-P offset, which the silhouette cannot see) and, with the fixed lying pose
   only, near the mid-thigh height.
 
+Depth: the projection cannot see the body's A-P position. The fit puts the body where the
+DXA geometry says the image plane is (:mod:`engine.dxa`): the fitted skin's A-P extent is
+centred on the plane through ``geometry.origin`` normal to the projection (after the fit, a
+pure A-P translation: the silhouette and every energy term are unchanged). The phantom
+renderer (:func:`engine.phantom.generate.render_dxa`) puts that plane through the supine
+body's mid-depth, so the two conventions agree; a scanner file's origin carries no table
+height, and there the depth is only defined up to this convention.
+
 Two Adam stages (placement + limbs + height first, then everything) on the mask resampled
 to ``work_spacing_mm``. The metric is the IoU of the rasterised projected body against M_S
 at full resolution; fits below ``flag_below_iou`` are returned flagged with a reason
@@ -398,6 +406,11 @@ def _fit_dxa(mask, geometry, model, landmarks, sex, height_m, options, progress,
 
     # -- result ---------------------------------------------------------------------------------
     with torch.no_grad():
+        # depth (A-P), which the projection cannot see: the body's mid-depth in the DXA plane
+        # (the skin's A-P extent centred on the plane through the origin; module docstring)
+        v_n = posed(shape_p, dpose, trans).vertices[0] @ normal_t
+        plane = float(np.asarray(geometry.origin, float) @ np.asarray(geometry.direction, float)[:, 2])
+        trans += (plane - 0.5 * float(v_n.min() + v_n.max())) * normal_t
         out = posed(shape_p, dpose, trans)
         pose = ref_pose.clone()
         pose[0, pose_joints] += dpose

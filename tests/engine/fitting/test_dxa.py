@@ -22,7 +22,9 @@ def _subject(anny, phenotype, arm=(10.0, 15.0), tweak=0.05, shift=(3.0, -1050.0)
     with torch.no_grad():
         out = anny(s, pose, translation_mm=torch.tensor([[shift[0], 0.0, shift[1]]]))
     v = out.vertices[0].double().numpy()
-    return v, out.joints[0].double().numpy(), silhouette(v, anny.faces, GEOM, SHAPE)
+    # the DXA depth convention (engine.dxa): the body's mid-depth lies in the image plane (y = 0)
+    ap = np.array([0.0, 0.5 * (v[:, 1].min() + v[:, 1].max()), 0.0])
+    return v - ap, out.joints[0].double().numpy() - ap, silhouette(v - ap, anny.faces, GEOM, SHAPE)
 
 
 def _report(fit, truth, verts, label):
@@ -48,6 +50,8 @@ def test_recovers_a_synthetic_male_silhouette(anny, male_fit):
     err, vmm = _report(fit, MALE, verts, "male, sex known")
     assert fit.iou >= 0.9 and not fit.flagged and fit.reason == ""
     assert vmm < 25.0
+    # depth convention (engine.dxa): the fitted skin's A-P extent is centred on the image plane
+    assert abs(0.5 * (fit.vertices[:, 1].min() + fit.vertices[:, 1].max()) - GEOM.origin[1]) < 0.5
     assert abs(err["height"]) < 0.06 and abs(err["weight"]) < 0.2
     assert fit.vertices.shape == (anny.num_vertices, 3) and fit.faces.shape == anny.faces.shape
     assert fit.metrics["boundary_mm"] < 3.0 and fit.history[-1] < fit.history[0]
