@@ -264,12 +264,12 @@ def test_a_report_step_after_a_finished_run_adds_only_the_reports(cohort, serial
     assert _digests(out, ids) == _digests(serial.out, ids)  # earlier steps untouched
 
 
-def test_steps_that_do_not_exist_yet_fail_before_anything_runs(cohort, tmp_path):
-    for steps, what in (("segment,fit,predict:osso", "predict:osso"), ("fit,predict:hit", "predict:hit")):
-        with pytest.raises(ModelError, match="not available") as e:
-            run_batch(read_manifest(cohort / "cohort.csv"), steps, tmp_path / "x", workers=0)
-        assert what in str(e.value)
+def test_steps_that_do_not_exist_fail_before_anything_runs(cohort, tmp_path):
+    with pytest.raises(ModelError, match="not available") as e:
+        run_batch(read_manifest(cohort / "cohort.csv"), "fit,predict:nosuch", tmp_path / "x", workers=0)
+    assert "predict:nosuch" in str(e.value) and "osso" in str(e.value) and "hit" in str(e.value)  # installed ones listed
     assert not (tmp_path / "x").exists()
+    assert [s.name for s in parse_steps("fit,predict:hit,predict:osso")] == ["fit", "predict:hit", "predict:osso"]
     with pytest.raises(InputError, match="add 'fit'"):
         parse_steps("segment,predict:skel")
     with pytest.raises(InputError, match="unknown step"):
