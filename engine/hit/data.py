@@ -85,11 +85,14 @@ class Example:
 
 
 # -- phantoms --------------------------------------------------------------------------------------
-def phantom_truth_fit(model, phenotype: dict[str, float], free_vertices: NDArray, prone_vertices: NDArray):  # type: ignore[no-untyped-def]
-    """The phantom's known body as a :class:`~engine.fitting.points.PointFit`: Anny with the
-    phantom's phenotype in the phantom's lying pose (model placement, no translation);
-    ``vertices`` = the free surface, ``tight_vertices`` = the surface pressed on the MRI
-    table (world LPS mm)."""
+def phantom_truth_fit(model, phenotype: dict[str, float], free_vertices: NDArray, prone_vertices: NDArray,  # type: ignore[no-untyped-def]
+                      pose: NDArray | None = None, model_vertices: bool = False,
+                      metrics: dict[str, Any] | None = None):
+    """The phantom's known body as a :class:`~engine.fitting.points.PointFit`: the body
+    model with the phantom's phenotype in ``pose`` (default the phantom's lying pose; model
+    placement, no translation); ``vertices`` = the free surface (``model_vertices``: the
+    model's own surface in that pose instead), ``tight_vertices`` = the surface pressed on
+    the MRI table (world LPS mm). Also :func:`engine.hit.truth.phantom_fit`'s core."""
     import torch
 
     from ..body.model import cpu_fit_mode
@@ -97,15 +100,17 @@ def phantom_truth_fit(model, phenotype: dict[str, float], free_vertices: NDArray
     from ..phantom.tissues import lying_pose
 
     shape = model.shape_from_dict(phenotype)
-    pose = lying_pose(model)
+    pose_t = lying_pose(model) if pose is None else torch.as_tensor(np.asarray(pose)[None], dtype=torch.float32)
     with cpu_fit_mode(1), torch.no_grad():
-        out = model(shape, pose)
+        out = model(shape, pose_t)
     full = {n: float(v) for n, v in zip(model.shape_names, shape[0].tolist())}
-    return PointFit(model_name="anny", shape=full, pose=pose[0].double().numpy(), translation_mm=np.zeros(3),
-                    transform=model.native_transform, vertices=np.asarray(free_vertices, float),
+    verts = out.vertices[0].double().numpy() if model_vertices else np.asarray(free_vertices, float)
+    return PointFit(model_name=model.name, shape=full,
+                    pose=pose_t[0].double().numpy() if pose is None else np.asarray(pose, float),
+                    translation_mm=np.zeros(3), transform=model.native_transform, vertices=verts,
                     joints=out.joints[0].double().numpy(), faces=np.asarray(model.faces, np.int64),
                     tight_vertices=np.asarray(prone_vertices, float),
-                    metrics={"source": "phantom truth (known shape, lying pose, prone table surface)"})
+                    metrics=metrics or {"source": "phantom truth (known shape, lying pose, prone table surface)"})
 
 
 def _phantom_arrays(seed: int, index: int, settings_overrides: dict[str, Any], cancel: CancelToken) -> dict[str, Any]:

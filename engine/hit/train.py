@@ -11,7 +11,11 @@ ones) are kept apart for the validation metrics.
 Per study, ``points`` points are drawn (:func:`engine.hit.data.sample_points`: half near
 class boundaries, deterministic from the seed and the study's position), mapped into the
 body's canonical space (:func:`canonical_map`) and paired with the body's shape code
-(:func:`shape_code`). The network is trained with cross-entropy by Adam (``lr``, cosine decay
+(:func:`shape_code`). The network is trained with class-weighted cross-entropy
+(:func:`class_weights`: ``class_weighting`` "inverse_sqrt" weighs class ``k`` by
+``1 / sqrt(f_k)`` of its share ``f_k`` of the training points, so sparse IMVAT and thin BT
+are predicted at all; "none": plain cross-entropy; the weights are recorded in the model's
+header, ``training.class_weights``) by Adam (``lr``, cosine decay
 over ``steps`` steps of ``batch`` points drawn from all studies; the batch of step ``s`` is
 drawn from ``(seed, s)``, so a resumed run takes the same batches). Every ``checkpoint_every``
 steps the state is written to ``MODEL/checkpoint.pt`` (tensors only, read back with
@@ -25,7 +29,7 @@ Options (``--option``): ``phantoms`` (24), ``phantom_seed`` (101), ``holdout`` (
 point's normalised shape code during training, in code standard deviations), ``width``
 (128), ``depth`` (4), ``frequencies`` (6), ``use_shape`` (true), ``checkpoint_every`` (250),
 ``studies`` (list of study folders; the CLI's positional STUDIES), ``canonical`` ("auto" =
-"template", :func:`canonical_map`).
+"template", :func:`canonical_map`), ``class_weighting`` ("inverse_sqrt"; "none").
 """
 from __future__ import annotations
 
@@ -53,7 +57,7 @@ CHECKPOINT = "checkpoint.pt"
 
 DEFAULTS: dict[str, Any] = dict(phantoms=24, phantom_seed=101, holdout=4, points=60000, steps=3000, batch=4096,
                                 lr=2e-3, width=128, depth=4, frequencies=6, use_shape=True, checkpoint_every=250,
-                                studies=None, canonical="auto", code_noise=0.3)
+                                studies=None, canonical="auto", code_noise=0.3, class_weighting="inverse_sqrt")
 
 
 # -- canonical space ----------------------------------------------------------------------------------
@@ -312,6 +316,22 @@ def chance_probabilities(chance: Mapping[str, Any], points: NDArray) -> NDArray[
 
 
 # -- training ---------------------------------------------------------------------------------------------
+def class_weights(classes: NDArray, kind: str = "inverse_sqrt", k: int = len(CLASSES)) -> NDArray[np.float64]:
+    """Cross-entropy weight per class from the training points' classes: ``kind``
+    "inverse_sqrt" ``w_k = 1 / sqrt(f_k)`` (``f_k`` the class's share of the points; a class
+    absent from them gets the largest weight of the present ones), scaled so that the
+    point-averaged weight ``sum_k f_k w_k`` is 1 (the loss keeps its scale); "none": all 1."""
+    if kind == "none":
+        return np.ones(k)
+    if kind != "inverse_sqrt":
+        raise InputError(f"unknown class_weighting {kind!r} (inverse_sqrt, none)")
+    f = np.bincount(np.asarray(classes, np.int64), minlength=k)[:k] / max(len(classes), 1)
+    w = np.zeros(k)
+    w[f > 0] = 1.0 / np.sqrt(f[f > 0])
+    w[f == 0] = w.max() if np.any(f > 0) else 1.0
+    return w / max(float((f * w).sum()), 1e-12) if np.any(f > 0) else w
+
+
 def _batch(ps: PointSet, seed: int, step: int, size: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     rng = np.random.default_rng(np.random.SeedSequence([int(seed), int(step), 0x42]))
     i = rng.integers(0, len(ps.classes), size)
@@ -320,8 +340,10 @@ def _batch(ps: PointSet, seed: int, step: int, size: int) -> tuple[torch.Tensor,
 
 def fit_network(ps: PointSet, spec: ModelSpec, *, steps: int, batch: int, lr: float, seed: int,
                 checkpoint: Path | None = None, checkpoint_every: int = 250, code_noise: float = 0.3,
+                weights: Sequence[float] | None = None,
                 progress: Progress | None = None, cancel: CancelToken | None = None) -> tuple[TissueNet, dict[str, Any]]:
-    """Train a :class:`TissueNet` of ``spec`` on ``ps`` (module docstring); resumes from
+    """Train a :class:`TissueNet` of ``spec`` on ``ps`` (module docstring) with cross-entropy
+    weighted per class by ``weights`` (:func:`class_weights`; None: unweighted); resumes from
     ``checkpoint`` when it holds a run of the same spec. Returns (net, history)."""
     progress = progress or no_progress()
     cancel = cancel or CancelToken()
@@ -331,7 +353,7 @@ def fit_network(ps: PointSet, spec: ModelSpec, *, steps: int, batch: int, lr: fl
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: 0.5 * (1 + math.cos(math.pi * min(s, steps) / steps)))
     start, losses = 0, []
     sig = json.dumps({**spec.to_dict(), "training": {}, "steps": steps, "batch": batch, "lr": lr, "seed": seed,
-                      "code_noise": code_noise,
+                      "code_noise": code_noise, "class_weights": None if weights is None else [float(w) for w in weights],
                       "n": int(len(ps.classes))}, sort_keys=True)
     if checkpoint is not None and checkpoint.is_file():
         state = torch.load(checkpoint, weights_only=True)
@@ -353,7 +375,7 @@ def fit_network(ps: PointSet, spec: ModelSpec, *, steps: int, batch: int, lr: fl
 
     net.train()
     t0 = time.perf_counter()
-    loss_fn = torch.nn.CrossEntropyLoss()
+    loss_fn = torch.nn.CrossEntropyLoss(weight=None if weights is None else torch.tensor(weights, dtype=torch.float32))
     for step in range(start, steps):
         cancel.raise_if_cancelled()
         x, z, y = _batch(ps, seed, step, batch)
@@ -443,12 +465,16 @@ def train_hit(out: Path, data: Path | None = None, seed: int = 0, threads: int =
     names = code_names()
     ps = point_set(train_ex, int(opts["points"]), seed, canonical, names, progress.sub(0.25, 0.3), cancel)
     spec = make_spec(ps, names, canonical, **{k: opts[k] for k in ("frequencies", "width", "depth", "use_shape")})
+    weights = class_weights(ps.classes, str(opts["class_weighting"]))
     spec.training = {"data": data_info, "train": [e.name for e in train_ex], "validation": [e.name for e in val_ex],
                      "seed": seed, "threads": threads, "points_per_study": int(opts["points"]),
-                     "steps": int(opts["steps"]), "batch": int(opts["batch"]), "lr": float(opts["lr"])}
+                     "steps": int(opts["steps"]), "batch": int(opts["batch"]), "lr": float(opts["lr"]),
+                     "class_weighting": str(opts["class_weighting"]),
+                     "class_weights": {n: float(w) for n, w in zip(CLASSES, weights)}}
     net, hist = fit_network(ps, spec, steps=int(opts["steps"]), batch=int(opts["batch"]), lr=float(opts["lr"]),
                             seed=seed, checkpoint=out / CHECKPOINT, checkpoint_every=int(opts["checkpoint_every"]),
                             code_noise=float(opts["code_noise"]),
+                            weights=None if opts["class_weighting"] == "none" else weights.tolist(),
                             progress=progress.sub(0.3, 0.95), cancel=cancel)
     net.save(out / MODEL_FILE)
     write_text_atomic(out / HEADER_FILE, json.dumps(spec.to_dict(), indent=1) + "\n")
@@ -456,7 +482,8 @@ def train_hit(out: Path, data: Path | None = None, seed: int = 0, threads: int =
     write_with(out / "chance.npz", lambda tmp: _savez(tmp, chance))
     metrics: dict[str, Any] = {"classes": list(CLASSES), "canonical": canonical, "use_shape": spec.use_shape,
                                "train_subjects": len(train_ex), "validation_subjects": len(val_ex),
-                               "train_points": int(len(ps.classes)), **hist}
+                               "train_points": int(len(ps.classes)),
+                               "class_weights": spec.training["class_weights"], **hist}
     if val_ex:
         progress(0.96, "validation")
         vs = point_set(val_ex, min(int(opts["points"]), 20000), seed + 1, canonical, names)
@@ -490,6 +517,8 @@ def model_card(metrics: Mapping[str, Any], spec: ModelSpec) -> str:
         f"- training: {t.get('steps')} Adam steps of {t.get('batch')} points, lr {t.get('lr')} (cosine), "
         f"{t.get('points_per_study')} points per study (half near class boundaries), seed {t.get('seed')}, "
         f"{t.get('threads')} thread(s); final training loss {metrics.get('final_loss', float('nan')):.4f}",
+        f"- loss: cross-entropy, class weighting `{t.get('class_weighting', 'none')}`"
+        + (f" ({_fmt(t.get('class_weights'))})" if t.get("class_weights") else ""),
         "", "## Validation (points sampled like the training points, held-out subjects)", "",
         f"- network Dice: {_fmt(val.get('dice'))}",
         f"- chance Dice (training set's class frequencies per 20 mm cell of canonical space): {_fmt(val.get('chance_dice'))}",
@@ -500,8 +529,8 @@ def model_card(metrics: Mapping[str, Any], spec: ModelSpec) -> str:
         "trained and scored on phantoms learns those rules: phantom Dice is an upper bound of what real scans give.",
         "- The phantoms' body fits are their known bodies (shape, lying pose, table surface), not MRI fits: "
         "an MRI fit's errors add to the prediction's on real scans.",
-        "- BT follows the phantom truth (all bones) while HIT's BT is long bones + hip; IMVAT is sparse in the "
-        "phantoms and predicted poorly.",
+        "- BT follows the phantom truth (all bones) while HIT's BT is long bones + hip; IMVAT is sparse and "
+        "scattered in the phantoms: the class-weighted loss makes it predicted, but poorly.",
         "- Retrain on your own segmented scans: `intus train hit STUDY... --out MODEL`.", ""]
     return "\n".join(lines)
 

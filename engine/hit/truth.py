@@ -81,10 +81,8 @@ def phantom_fit(data: Any, model: Any = None) -> Any:
     pose (the lying pose exactly; a posed phantom's pose fitted to its free skin), placed at
     the world origin like the phantom, ``tight_vertices`` = the skin on the MRI table.
     ``metrics``: ``pose_fit_mean_mm`` / ``pose_fit_max_mm`` (model vs free skin)."""
-    import torch
-
-    from ..fitting.points import PointFit
     from ..phantom.tissues import lying_pose
+    from .data import phantom_truth_fit
 
     if model is None:
         from ..body.anny_model import anny_model
@@ -98,15 +96,11 @@ def phantom_fit(data: Any, model: Any = None) -> Any:
     pose = pose0[0].double().numpy()
     if getattr(data, "pose", None) is not None:
         pose = _pose_to_vertices(model, shape, free, pose0)
-    with torch.no_grad():
-        out = model(shape, torch.as_tensor(pose[None], dtype=torch.float32))
-    v = out.vertices[0].double().numpy()
-    d = np.linalg.norm(v - free, axis=1)
-    return PointFit(model.name, model.shape_to_dict(shape), pose, np.zeros(3), model.native_transform, v,
-                    out.joints[0].double().numpy(), np.asarray(model.faces, np.int64),
-                    metrics={"pose_fit_mean_mm": float(d.mean()), "pose_fit_max_mm": float(d.max()),
-                             "source": "phantom truth"},
-                    tight_vertices=np.asarray(data.mri_tissues.skin.vertices, float))
+    fit = phantom_truth_fit(model, data.fit.phenotype, free, data.mri_tissues.skin.vertices, pose=pose,
+                            model_vertices=True, metrics={"source": "phantom truth"})
+    d = np.linalg.norm(fit.vertices - free, axis=1)
+    fit.metrics.update({"pose_fit_mean_mm": float(d.mean()), "pose_fit_max_mm": float(d.max())})
+    return fit
 
 
 def phantom_truth(data: Any, model: Any = None, bones: bool = True) -> PhantomTruth:

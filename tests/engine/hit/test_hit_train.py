@@ -12,7 +12,7 @@ import torch
 
 from intus.engine.hit.data import phantom_example
 from intus.engine.hit.infer import chance_labels, load_model, predict_tissues
-from intus.engine.hit.train import chance_occupancy, code_names, dice, point_set
+from intus.engine.hit.train import chance_occupancy, class_weights, code_names, dice, point_set
 from intus.engine.training import run_training
 
 SMALL = dict(mri_spacing=(6.0, 6.0, 20.0), mri_supersample=(1, 2), table_grid_mm=10.0)
@@ -57,6 +57,12 @@ def test_two_phantoms_train_a_network_that_beats_chance_on_a_third(phantoms, stu
     pred = predict_tissues(net, test.fit, test.labels.geometry, test.labels.shape, sex=test.sex, meshes=False)
     # chance from the same training points (the trainer's sampling, same seed)
     ps = point_set(phantoms[:2], 20000, seed, net.spec.canonical, code_names())
+    # the loss's class weights (inverse sqrt of the training points' class shares) are in the header
+    w = class_weights(ps.classes)
+    assert net.spec.training["class_weights"] == pytest.approx(dict(zip(("E", "BT", "LT", "SAT", "IMVAT"), w)))
+    share = np.bincount(ps.classes, minlength=5) / len(ps.classes)
+    assert float((share * w).sum()) == pytest.approx(1.0)
+    assert w[4] > w[2] and w[1] > w[2]  # sparse IMVAT and thin BT weigh more than LT
     base = chance_labels(chance_occupancy(ps), test.fit, test.labels.geometry, test.labels.shape, net.spec.canonical)
     got = {k: dice(pred.labels.array, truth, k) for k in (1, 2, 3)}
     ref = {k: dice(base, truth, k) for k in (1, 2, 3)}
@@ -67,3 +73,15 @@ def test_two_phantoms_train_a_network_that_beats_chance_on_a_third(phantoms, stu
     body = (pred.labels.array > 0).sum()
     assert abs(sum(pred.fractions.values()) - 1.0) < 1e-9
     assert pred.fractions["SAT"] == pytest.approx((pred.labels.array == 3).sum() / body)
+
+
+def test_class_weights_follow_inverse_sqrt_frequency():
+    classes = np.repeat(np.arange(5), [400, 100, 400, 100, 0])  # IMVAT absent
+    w = class_weights(classes)
+    f = np.array([0.4, 0.1, 0.4, 0.1, 0.0])
+    assert w[1] / w[0] == pytest.approx(2.0) and w[3] == pytest.approx(w[1])
+    assert w[4] == pytest.approx(w[1])  # absent: the largest present weight
+    assert float((f * w).sum()) == pytest.approx(1.0)
+    assert np.all(class_weights(classes, "none") == 1.0)
+    with pytest.raises(Exception, match="class_weighting"):
+        class_weights(classes, "focal")
