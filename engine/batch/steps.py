@@ -320,6 +320,10 @@ def _run_predict(subject: Subject, step: Step, sdir: Path, tmp: Path, params: di
             inputs[spec.key] = subject.paths[0]
     result, _ = predict_to_folder(predictor.name, inputs, tmp, registry=reg, settings=params)
     metrics = _flat_numbers(result.get("metrics") or {}, "", skip=("seconds",))
+    for key, unit in (("volumes_l", "l"), ("fractions", "fraction")):  # a tissue predictor's (hit) per class
+        for name, v in (result.get(key) or {}).items():
+            if isinstance(v, (int, float, np.integer, np.floating)):
+                metrics[f"{_slug(str(name))}_{unit}"] = float(v)
     joints = result.get("joint_centres") or {}
     for name, (a, b) in LENGTHS.items():
         if a in joints and b in joints:

@@ -10,11 +10,14 @@ result kind, e.g. OSSO or HIT predictions, is one more builder in :data:`SECTION
 * ``dxa``: the vendor-style region table (:mod:`.dxa_regions`) and the DXA figures;
 * ``body``: measurements of each fitted body (:func:`engine.body.measure.measure_body`);
 * ``tissues``: per-label volumes (ml) and fractions (% of body) of each 3-D label map
-  (:func:`engine.stats.label_stats`), and maps on one grid side by side with their difference
-  and Dice;
+  (:func:`engine.stats.label_stats`), the 3-D label maps of the study's predictions (HIT's
+  tissues) after the study's own, and each map beside the first with their difference and
+  Dice (a map on another grid laid on the first's: :func:`engine.stats.compare_labels`);
 * ``skeleton``: segment lengths, breadths and joint centres of a skeleton prediction, and its
   bones projected on the DXA against the bone mask (Dice, IoU, Hausdorff distance), and the
   corrections made by hand (:func:`corrections_table`; also a row under provenance);
+* ``osso``: each OSSO prediction's agreement with the DXA bone mask (:data:`OSSO_METRICS`,
+  refined and before the refinement) and its agreement map drawn with its legend;
 * ``quality``: each fit's metrics and the flags raised;
 * ``provenance``: Intus version, methods, parameters, model files with SHA-256.
 
@@ -176,8 +179,49 @@ def body_section(ctx: ReportContext) -> Section | None:
 
 
 # -- tissues ---------------------------------------------------------------------------------
+def prediction_results(study: Study, predictor: str | None = None) -> list[tuple[str, Mapping[str, Any]]]:
+    """``(name, result)`` of the predictions a study holds (all, or those of ``predictor``)."""
+    out: list[tuple[str, Mapping[str, Any]]] = []
+    for p in getattr(study, "predictions", None) or []:
+        res = getattr(p, "result", p)
+        if isinstance(res, Mapping) and (predictor is None or getattr(p, "predictor", None) == predictor):
+            out.append((str(getattr(p, "name", predictor or "prediction")), res))
+    return out
+
+
 def _volume_maps(study: Study) -> list[LabelMap]:
-    return [lab for lab in study.labels if lab.array.shape[0] > 1]
+    """The study's 3-D label maps, then the 3-D label maps its predictions hold (HIT's tissues),
+    so a prediction is compared with the segmentation it stands beside."""
+    maps = [lab for lab in study.labels if lab.array.shape[0] > 1]
+    for _, res in prediction_results(study):
+        lab = res.get("label_map")
+        if isinstance(lab, LabelMap) and lab.array.shape[0] > 1 and all(lab is not m for m in maps):
+            maps.append(lab)
+    return maps
+
+
+def _comparison_rows(base: LabelMap, other: LabelMap) -> list[list[str]]:
+    """Per label of ``base`` (matched by name): its volume (ml) in both maps, the difference and
+    Dice; ``other`` laid on ``base``'s grid (:func:`engine.stats.compare_labels`) when the grids
+    differ."""
+    same = other.array.shape == base.array.shape and other.geometry.isclose(base.geometry, tol=1e-3)
+    if not same:
+        from ..stats import compare_labels
+
+        agr, _ = compare_labels(other, base)
+        by_name = {a.name: a for a in agr}
+        return [[t.name, fmt(a.reference_ml), fmt(a.volume_ml), fmt(a.difference_ml), fmt(a.dice, 3)]
+                for t in base.table if (a := by_name.get(t.name)) is not None]
+    rows = []
+    unit = float(np.prod(base.geometry.spacing)) / 1000.0
+    for t in base.table:
+        o = next((x for x in other.table if x.name == t.name), None)
+        if o is None:
+            continue
+        a, b = base.array == t.value, other.array == o.value
+        va, vb = a.sum() * unit, b.sum() * unit
+        rows.append([t.name, fmt(va), fmt(vb), fmt(vb - va), fmt(mask_agreement(a, b)["dice"], 3)])
+    return rows
 
 
 def tissues_section(ctx: ReportContext) -> Section | None:
@@ -196,17 +240,7 @@ def tissues_section(ctx: ReportContext) -> Section | None:
                                 for r in rows}
     base = maps[0]
     for other in maps[1:]:
-        if other.array.shape != base.array.shape or not other.geometry.isclose(base.geometry, tol=1e-3):
-            continue
-        rows = []
-        unit = float(np.prod(base.geometry.spacing)) / 1000.0
-        for t in base.table:
-            o = next((x for x in other.table if x.name == t.name), None)
-            if o is None:
-                continue
-            a, b = base.array == t.value, other.array == o.value
-            va, vb = a.sum() * unit, b.sum() * unit
-            rows.append([t.name, fmt(va), fmt(vb), fmt(vb - va), fmt(mask_agreement(a, b)["dice"], 3)])
+        rows = _comparison_rows(base, other)
         if rows:
             sec.tables.append(Table(f"{other.name} against {base.name}",
                                     ["Label", f"{base.name} (ml)", f"{other.name} (ml)", "Difference (ml)", "Dice"], rows))
@@ -388,6 +422,44 @@ def skeleton_section(ctx: ReportContext) -> Section | None:
     return sec
 
 
+#: OSSO's agreement figures (thesis section 3.5, and the two that do not reward a growing projection)
+OSSO_METRICS = (("intersection_ratio", "Bone mask covered by the projection, intersection ratio (%)", 1),
+                ("hd_px", "Hausdorff distance, bone mask to projection (px)", 1),
+                ("hd_mm", "Hausdorff distance, bone mask to projection (mm)", 1),
+                ("dice", "Dice", 3), ("inside_percent", "Projection inside the bone mask (%)", 1),
+                ("hd_sym_mm", "Symmetric Hausdorff distance (mm)", 1))
+
+
+def osso_section(ctx: ReportContext) -> Section | None:
+    """OSSO predictions: the agreement of the projected skeleton with the DXA bone mask, refined
+    and before the refinement, and the agreement map with its legend."""
+    results = prediction_results(ctx.study, "osso")
+    if not results:
+        return None
+    sec = Section("osso", "Skeleton from the DXA (OSSO): agreement with the bone mask",
+                  ["The predicted bones projected along anterior-posterior on the DXA grid (P) against the "
+                   "bone mask M_B. The intersection ratio and the directed Hausdorff distance reward a "
+                   "projection that grows; Dice and the share inside M_B do not."])
+    for name, res in results:
+        met = res.get("metrics") or {}
+        before = met.get("unrefined") or {}
+        rows = [[label, fmt(met.get(key), d), fmt(before.get(key), d)] for key, label, d in OSSO_METRICS
+                if isinstance(met.get(key), (int, float))]
+        if rows:
+            sec.tables.append(Table(f"{name}: agreement", ["Measure", "Refined", "Before refinement"], rows))
+        sec.values[name] = {k: met.get(k) for k, _, _ in OSSO_METRICS} | {"unrefined": {k: before.get(k)
+                                                                                      for k, _, _ in OSSO_METRICS}}
+        maps = res.get("label_map") or []
+        agree = next((m for m in (maps if isinstance(maps, (list, tuple)) else [maps])
+                      if isinstance(m, LabelMap) and "agreement" in m.name.lower()), None)
+        if ctx.figures and agree is not None and ctx.study.dxa is not None:
+            from .figures import agreement_figure
+
+            sec.figures.append(agreement_figure(ctx.study.dxa, agree, f"{name}: agreement of the projected skeleton "
+                                                "with the DXA bone mask"))
+    return sec
+
+
 # -- fit quality -----------------------------------------------------------------------------
 _METRIC_NAMES = {"iou": ("IoU with the skin mask", 3), "boundary_mm": ("Mean outline distance (mm)", 1),
                  "mean_mm": ("Mean surface distance (mm)", 1), "p95_mm": ("95th percentile distance (mm)", 1),
@@ -492,7 +564,7 @@ def figures_section(ctx: ReportContext) -> Section | None:
 #: the section builders, in report order; a new result kind adds its builder here
 SECTION_BUILDERS: list[Callable[[ReportContext], Section | None]] = [
     subject_section, scans_section, dxa_section, body_section, tissues_section, skeleton_section,
-    quality_section, figures_section, provenance_section,
+    osso_section, quality_section, figures_section, provenance_section,
 ]
 
 

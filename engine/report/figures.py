@@ -120,6 +120,32 @@ def dxa_figures(ctx: "ReportContext", skin: np.ndarray, regions: Any) -> list[Fi
                    "the agreement map of the fitted body with the skin mask.", _png(fig))]
 
 
+def agreement_figure(dxa: Any, agreement: Any, caption: str) -> Figure:
+    """The DXA bone image with an agreement label map (``(1, ny, nx)`` on the DXA grid, e.g.
+    OSSO's: prediction only / bone mask only / both) over it, in its table's colours, with a legend."""
+    from matplotlib.colors import ListedColormap
+    from matplotlib.patches import Patch
+
+    MplFigure = _plt()
+    bone = np.asarray(dxa.bone.array[0], float)
+    lo, hi = np.percentile(bone, [1, 99.5])
+    arr = np.asarray(agreement.array[0])
+    top = max([lab.value for lab in agreement.table] + [int(arr.max())])
+    colours = [(0.0, 0.0, 0.0, 0.0)] * (top + 1)
+    for lab in agreement.table:
+        colours[lab.value] = tuple(c / 255.0 for c in lab.color) + (1.0,)
+    fig = MplFigure(figsize=(4.0, 7.0))
+    ax = fig.subplots(1, 1)
+    ext = _extent(dxa)
+    ax.imshow(bone, cmap="gray", vmin=lo, vmax=hi, extent=ext)
+    ax.imshow(np.ma.masked_equal(arr, 0), cmap=ListedColormap(colours), vmin=-0.5, vmax=top + 0.5, extent=ext,
+              interpolation="nearest", alpha=0.85)
+    ax.legend(handles=[Patch(color=colours[lab.value], label=lab.name) for lab in agreement.table], fontsize=6,
+              loc="lower center", bbox_to_anchor=(0.5, -0.12), ncol=3, frameon=False)
+    ax.tick_params(labelsize=6)
+    return Figure(caption, _png(fig), width_mm=80.0)
+
+
 def mri_figures(ctx: "ReportContext") -> list[Figure]:
     from matplotlib.colors import ListedColormap
     from matplotlib.patches import Patch

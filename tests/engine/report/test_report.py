@@ -233,3 +233,61 @@ def test_label_maps_on_one_grid_are_reported_side_by_side(fitted):
     assert rows["SAT"][1:] == [fmt(a.sum() * ml), fmt(b.sum() * ml), fmt((b.sum() - a.sum()) * ml),
                                fmt(2 * np.count_nonzero(a & b) / (a.sum() + b.sum()), 3)]
     assert rows["BT"][3:] == [fmt(0.0), fmt(1.0, 3)]
+
+
+def test_a_tissue_prediction_on_another_grid_is_compared_with_the_segmentation(fitted):
+    """HIT's predicted label map (a prediction the study holds, here on a grid twice as fine
+    along x) is reported beside the segmentation: volumes, difference and Dice on the
+    segmentation's grid."""
+    from intus.engine.geometry import Geometry
+    from intus.engine.labels import LabelMap
+    from intus.engine.prediction import Prediction
+    from intus.engine.study import Study
+
+    study = fitted[0]
+    truth = next(lab for lab in study.labels if lab.array.shape[0] > 1)
+    g = truth.geometry
+    shift = np.asarray(g.direction, float) @ np.array([-g.spacing[0] / 4, 0.0, 0.0])  # fine voxel centres
+    fine = Geometry(origin=np.asarray(g.origin) + shift, spacing=(g.spacing[0] / 2, g.spacing[1], g.spacing[2]),
+                    direction=g.direction)
+    arr = np.repeat(truth.array, 2, axis=2)  # (k, j, i): i along x, each voxel split in two
+    pred = LabelMap(arr, fine, truth.table, name="HIT tissues")
+    held = Study(name="hit", labels=[truth], predictions=[Prediction.of("hit", {"label_map": pred}, name="hit")])
+    rep = build_report(held, figures=False)
+    table = rep.section("tissues").tables[-1]
+    assert table.title == "HIT tissues against " + truth.name
+    rows = {r[0]: r for r in table.rows}
+    ml = float(np.prod(g.spacing)) / 1000.0
+    sat = truth.table.by_name("SAT").value
+    v = np.count_nonzero(truth.array == sat) * ml
+    assert rows["SAT"][1:] == [fmt(v), fmt(v), fmt(0.0), fmt(1.0, 3)]
+
+
+def test_an_osso_prediction_reports_its_agreement_and_map(fitted, tmp_path):
+    """The OSSO section: the thesis's agreement figures refined and before refinement, from
+    the prediction's metrics, and the agreement map drawn with its legend (a figure in the PDF)."""
+    from intus.engine.osso.metrics import agreement_labelmap, projection_metrics
+    from intus.engine.prediction import Prediction
+    from intus.engine.study import Study
+
+    study = fitted[0]
+    dxa = study.dxa
+    ny, nx = dxa.bone.array.shape[1:]
+    mb = np.zeros((ny, nx), bool)
+    mb[ny // 4: ny // 2, nx // 3: nx // 2] = True
+    p = np.zeros_like(mb)
+    p[ny // 4 + 5: ny // 2 + 5, nx // 3: nx // 2 + 3] = True
+    sp = dxa.pixel_spacing_mm
+    after, before = projection_metrics(p, mb, sp), projection_metrics(p[::-1], mb, sp)
+    agree = agreement_labelmap(p, mb, dxa.geometry)
+    res = {"label_map": [agree], "metrics": {**after, "unrefined": before}}
+    held = Study(name="osso", dxa=dxa, predictions=[Prediction.of("osso", res, name="osso")])
+    rep = build_report(held, figures=True)
+    sec = rep.section("osso")
+    rows = {r[0]: r for r in sec.tables[0].rows}
+    key = "Bone mask covered by the projection, intersection ratio (%)"
+    assert rows[key][1:] == [fmt(after["intersection_ratio"]), fmt(before["intersection_ratio"])]
+    assert rows["Dice"][1] == fmt(after["dice"], 3)
+    assert len(sec.figures) == 1 and sec.figures[0].png[:8] == b"\x89PNG\r\n\x1a\n"
+    text = _text(export_report(held, tmp_path / "osso.pdf")["pdf"])
+    assert _row(text, key, fmt(after["intersection_ratio"]), fmt(before["intersection_ratio"]))
