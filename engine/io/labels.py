@@ -761,6 +761,25 @@ def _functional(shared, frame, seq_kw: str):
     return None
 
 
+def _seg_frames(fp: Any, ds: Any, iter_pixels: Any, p: Path) -> Any:
+    """The SEG's frames. 1-bit frames whose pixel count is not a multiple of 8 are packed one
+    after another without padding (PS3.5 8.1.1), which a per-frame decoder misreads: those
+    (uncompressed) are unpacked from the whole pixel data at once, the rest streamed."""
+    import pydicom
+
+    n_frames, rows, cols = int(getattr(ds, "NumberOfFrames", 1) or 1), int(ds.Rows), int(ds.Columns)
+    ts = str(getattr(getattr(ds, "file_meta", None), "TransferSyntaxUID", ""))
+    if int(getattr(ds, "BitsAllocated", 1) or 1) != 1 or (rows * cols) % 8 == 0 or ts not in (
+            "1.2.840.10008.1.2", "1.2.840.10008.1.2.1"):
+        return iter_pixels(fp)
+    data = pydicom.dcmread(fp).PixelData  # the size was checked against the file
+    n = n_frames * rows * cols
+    bits = np.unpackbits(np.frombuffer(data, np.uint8), bitorder="little")
+    if bits.size < n:
+        raise InputError(f"SEG pixel data is truncated: {bits.size} bits for {n} pixels", p)
+    return bits[:n].reshape(n_frames, rows, cols)
+
+
 def read_dicom_seg(path: str | Path, *, table: LabelTable | None = None, reference: Any = None,
                    shape: Sequence[int] | None = None) -> LabelMap:
     """Read a DICOM Segmentation as a uint8 :class:`LabelMap`.
@@ -884,7 +903,7 @@ def _read_dicom_seg(p: Path, *, table: LabelTable | None, reference: Any,
     overlap = 0
     fp = open_bounded(p)
     try:
-        frames = iter_pixels(fp)
+        frames = _seg_frames(fp, ds, iter_pixels, p)
         for f_idx, frame in enumerate(frames):
             frame = np.asarray(frame)
             k = k_of_frame[f_idx]

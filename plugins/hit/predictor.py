@@ -17,7 +17,9 @@ map), ``meshes`` (one surface per body class, l_k = 0.5), what
 likeliest classes are close; ``dxa_thickness`` with the optional ``dxa`` input),
 ``volumes_l``, ``fractions``, ``metrics`` (timings, points evaluated) and ``tissues`` (the
 :class:`~engine.hit.prediction.TissuePrediction`, not saved with a study).
-:func:`export_result` writes ``tissues.nii.gz``, ``tissues.seg.nrrd``, ``meshes/*.ply`` and
+:func:`export_result` writes ``tissues.nii.gz``, ``tissues.seg.nrrd``, ``tissues.dcm`` (a DICOM-SEG
+on the source MRI series, its identifiers pseudonymised, when the input was a DICOM series or a
+study holding it and the grid is the MRI's), ``meshes/*.ply`` and
 :func:`engine.hit.products.write_products`' probability maps, uncertainty and volumes
 (JSON / CSV).
 """
@@ -140,8 +142,12 @@ class HitPredictor:
         dxa = dxa if dxa is not None and hasattr(dxa, "soft") else None
         metrics = {k: v for k, v in pred.info.items() if k != "levels"}
         metrics.update({"grid": grid, **({"note": note} if note else {})})
-        return {"label_map": pred.labels, "meshes": list(pred.meshes.values()), **extras(pred, dxa),
-                "volumes_l": pred.volumes_l, "fractions": pred.fractions, "metrics": metrics, "tissues": pred}
+        out = {"label_map": pred.labels, "meshes": list(pred.meshes.values()), **extras(pred, dxa),
+               "volumes_l": pred.volumes_l, "fractions": pred.fractions, "metrics": metrics, "tissues": pred}
+        src = inputs.get("mri")
+        if isinstance(src, (str, Path)) and grid == "mri":  # a DICOM-SEG export references its series
+            out["source_path"] = str(src)
+        return out
 
 
 def export_result(result: Mapping[str, Any], folder: str | Path) -> dict[str, Any]:
@@ -167,4 +173,12 @@ def export_result(result: Mapping[str, Any], folder: str | Path) -> dict[str, An
         write_mesh(m, p)
         meshes.append(str(p))
     written["meshes"] = meshes
+    src = result.get("source_path")
+    if src is not None:  # a DICOM-SEG on the source MRI series, identifiers pseudonymised
+        from intus.engine.io.labels import write_dicom_seg
+
+        try:
+            written["label_map_dicom_seg"] = [str(write_dicom_seg(lab, root / "tissues.dcm", src, deidentify=True))]
+        except InputError as e:  # not DICOM, or no series on the label map's grid
+            written["label_map_dicom_seg_skipped"] = str(e)
     return written

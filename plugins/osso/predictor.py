@@ -210,7 +210,7 @@ def export_result(result: Mapping[str, Any], folder: str | Path, formats: Any = 
         from intus.engine.io.labels import write_dicom_seg
 
         try:
-            paths["projection_seg"] = write_dicom_seg(proj, out / "projection.dcm", src)
+            paths["projection_seg"] = write_dicom_seg(proj, out / "projection.dcm", src, deidentify=True)
         except InputError as e:  # not a DICOM input, or no source image of the DXA's size
             paths["projection_seg_skipped"] = str(e)
     write_text_atomic(out / "metrics.json", json.dumps(result.get("metrics", {}), indent=1, default=float))

@@ -74,3 +74,29 @@ def test_predict_hit_on_a_fit_folder_uses_a_mm_grid(folders, tmp_path):
     assert np.allclose(lab.geometry.spacing, 10.0)
     body_l = (lab.array > 0).sum() * 1e-3
     assert 40 < body_l < 140  # a 76 kg man's body (L), on 10 mm voxels
+
+
+def test_a_prediction_on_a_dicom_series_is_also_written_as_a_pseudonymised_dicom_seg(folders, tmp_path):
+    """export_result writes ``tissues.dcm`` referencing the source MRI series (the label map
+    on its grid, read back equal: 1-bit frames of a pixel count that is not a multiple of 8),
+    with none of the source's patient identifiers; without DICOM images to reference, the
+    DICOM-SEG is skipped with the reason."""
+    import pydicom
+
+    from intus.engine.io.dicom_write import write_series
+    from intus.engine.io.labels import read_labels_any
+    from intus.plugins.hit.predictor import export_result
+
+    _, ex = folders
+    assert (ex.mri.shape[1] * ex.mri.shape[2]) % 8  # the packing case
+    src = tmp_path / "mri_dicom"
+    write_series(ex.mri, src, description="HIT test MRI", modality="MR",
+                 patient={"name": "Doe^Jane", "id": "PAT-4471"})
+    written = export_result({"label_map": ex.labels, "source_path": str(src)}, tmp_path / "out")
+    seg = read_labels_any(written["label_map_dicom_seg"][0], reference=ex.mri)
+    assert np.array_equal(seg.array, ex.labels.array)
+    ds = pydicom.dcmread(written["label_map_dicom_seg"][0])
+    assert "Doe" not in str(ds.PatientName) and ds.PatientID != "PAT-4471"
+    root = folders[0]  # a study of NIfTI files: nothing for a DICOM-SEG to reference
+    skipped = export_result({"label_map": ex.labels, "source_path": str(root / "study")}, tmp_path / "out2")
+    assert "label_map_dicom_seg" not in skipped and skipped["label_map_dicom_seg_skipped"]
