@@ -214,13 +214,16 @@ def cmd_segment(args: argparse.Namespace) -> int:
     if str(args.out).lower().endswith(".dcm") and source is None:
         raise InputError("a DICOM-SEG (.dcm) references its source DICOM images, and this input is "
                          "not DICOM: write .nii.gz, .nrrd or .seg.nrrd instead", args.path)
+    if args.identify and args.deidentify:
+        raise InputError("--identify and --deidentify contradict each other: give one "
+                         "(de-identified is the default)")
     study = open_path(args.path, spacing=_spacing(args))
     require_stated_spacing(study, "segment and measure areas and volumes")
     method = args.method or default_method(study)
     if method not in METHODS:
         raise InputError(f"unknown method {method!r} (known: {', '.join(sorted(METHODS))})")
     labels = segment(study, method, Progress(_progress(args, method)), CancelToken(), **params)
-    out = write_labels_any(labels, args.out, source, deidentify=args.deidentify)
+    out = write_labels_any(labels, args.out, source, deidentify=not args.identify)
     candidates = study.images + ([study.dxa.soft] if study.dxa is not None else [])
     image = next((im for im in candidates if im.shape == labels.shape), None)
     rows = to_dicts(label_stats(labels, image, total=True))
@@ -377,10 +380,12 @@ def build_parser() -> argparse.ArgumentParser:
     sg.add_argument("--param", action="append", metavar="KEY=VALUE",
                     help="method parameter, e.g. --param bone_percent=18 (repeatable)")
     sg.add_argument("--spacing", type=float, nargs=2, metavar=("ROW_MM", "COL_MM"), help=SPACING_HELP)
-    sg.add_argument("--deidentify", action="store_true",
-                    help="DICOM-SEG: replace the patient name, ID and accession number copied from the "
-                         "source by pseudonyms (the same within a run, or across runs that set "
-                         "INTUS_DEIDENTIFY_SALT) and drop the birth date")
+    sg.add_argument("--identify", action="store_true",
+                    help="DICOM-SEG: keep the patient name, ID, birth date and accession number of the "
+                         "source, so that the SEG joins the source patient's record (default: de-identified, "
+                         "pseudonyms that are the same within a run, or across runs that set "
+                         "INTUS_DEIDENTIFY_SALT, and no birth date)")
+    sg.add_argument("--deidentify", action="store_true", help=argparse.SUPPRESS)  # the default; kept for scripts
     _output_args(sg)
     sg.set_defaults(func=cmd_segment)
 

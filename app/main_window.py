@@ -180,8 +180,11 @@ class MainWindow(QMainWindow):
         self.act_save_labels_as.triggered.connect(lambda _c=False: self._guarded(self.editor.files.save_as))
         self.act_deidentify_seg = QAction("De-identify DICOM-SEG", self)  # read by editor.files.save_to
         self.act_deidentify_seg.setCheckable(True)
-        self.act_deidentify_seg.setToolTip("DICOM-SEG saves: replace the patient name, ID and accession "
-                                           "number copied from the source by pseudonyms; drop the birth date")
+        self.act_deidentify_seg.setChecked(True)  # exports are de-identified unless the user opts out
+        self.act_deidentify_seg.setToolTip("DICOM-SEG saves (on by default): replace the patient name, ID and "
+                                           "accession number copied from the source by pseudonyms and drop the "
+                                           "birth date; uncheck to keep them, so that the SEG joins the "
+                                           "source patient's record")
         for a in (self.act_open_labels, self.act_save_labels, self.act_save_labels_as):
             self.addAction(a)
         self._on_editor_state()

@@ -137,8 +137,8 @@ class SessionFiles:
                 "DICOM-SEG needs the source DICOM images: this image was not opened from DICOM", p))
             return None
         snap, rev = snapshot(s.labelmap), s.editor.revision
-        act = getattr(self.win, "act_deidentify_seg", None)  # File > De-identify DICOM-SEG
-        deidentify = bool(is_seg and act is not None and act.isChecked())
+        act = getattr(self.win, "act_deidentify_seg", None)  # File > De-identify DICOM-SEG (on by default)
+        deidentify = bool(is_seg and (act is None or act.isChecked()))
 
         def fn(progress, cancel):
             progress(0.0, f"writing {p.name}")

@@ -152,7 +152,7 @@ SALT_ENV = "INTUS_DEIDENTIFY_SALT"
 
 def run_pseudonymizer() -> Pseudonymizer:
     """The pseudonymizer of this run: salted with ``$INTUS_DEIDENTIFY_SALT`` when set (the
-    same pseudonyms across runs, e.g. one ``intus segment --deidentify`` call per series),
+    same pseudonyms across runs, e.g. one ``intus segment`` call per series),
     else with one random salt per process."""
     global _RUN
     secret = os.environ.get(SALT_ENV, "")

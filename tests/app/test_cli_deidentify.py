@@ -1,5 +1,5 @@
-"""`intus segment DICOM --out x.dcm --deidentify`: a valid DICOM-SEG without the source's
-patient identifiers (pseudonyms instead), still on the source's grid."""
+"""`intus segment DICOM --out x.dcm`: by default a valid DICOM-SEG without the source's
+patient identifiers (pseudonyms instead), still on the source's grid; `--identify` keeps them."""
 from __future__ import annotations
 
 import json
@@ -39,7 +39,7 @@ def _body_series(folder: Path) -> Image:
 def test_segment_deidentify_writes_a_valid_pseudonymised_seg(tmp_path, capsys):
     img = _body_series(tmp_path / "mr")
     out = tmp_path / "seg.dcm"
-    assert main(["segment", str(tmp_path / "mr"), "--out", str(out), "--deidentify", "--json", "-q"]) == 0
+    assert main(["segment", str(tmp_path / "mr"), "--out", str(out), "--json", "-q"]) == 0
     assert json.loads(capsys.readouterr().out)["out"] == str(out)
     raw = out.read_bytes()
     for value in ("Doe", "Jane", IDS["id"], IDS["birth_date"], "ACC20261218"):
@@ -49,7 +49,11 @@ def test_segment_deidentify_writes_a_valid_pseudonymised_seg(tmp_path, capsys):
     r = subprocess.run([shutil.which("dciodvfy") or "dciodvfy", str(out)], capture_output=True, text=True)
     assert not [ln for ln in (r.stdout + r.stderr).splitlines() if ln.startswith("Error")]
     assert read_dicom_seg(out, reference=img).array.any()
-    # without the flag the SEG joins the source patient as DICOM asks
+    # --identify: the user opts in, and the SEG joins the source patient as DICOM asks
     plain = tmp_path / "plain.dcm"
-    assert main(["segment", str(tmp_path / "mr"), "--out", str(plain), "--json", "-q"]) == 0
+    assert main(["segment", str(tmp_path / "mr"), "--out", str(plain), "--identify", "--json", "-q"]) == 0
     assert pydicom.dcmread(plain, stop_before_pixels=True).PatientID == IDS["id"]
+    # the old explicit flag still means the default; both at once is an error
+    assert main(["segment", str(tmp_path / "mr"), "--out", str(tmp_path / "d.dcm"), "--deidentify", "-q"]) == 0
+    assert main(["segment", str(tmp_path / "mr"), "--out", str(tmp_path / "e.dcm"), "--deidentify",
+                 "--identify", "-q"]) != 0

@@ -153,13 +153,16 @@ def test_dicom_seg_is_offered_and_written_when_the_image_came_from_dicom(window,
         np.testing.assert_array_equal(back.array, layer.array)
         import pydicom
 
-        assert pydicom.dcmread(out, stop_before_pixels=True).get("PatientIdentityRemoved") != "YES"
-        window.act_deidentify_seg.setChecked(True)  # File > De-identify DICOM-SEG
-        anon = pydicom.dcmread(window.editor.files.save_as(s, tmp_path / "seg" / "anon.dcm", wait=True),
-                               stop_before_pixels=True)
+        # de-identified by default (File > De-identify DICOM-SEG is checked)
+        anon = pydicom.dcmread(out, stop_before_pixels=True)
+        assert window.act_deidentify_seg.isChecked()
         assert anon.PatientIdentityRemoved == "YES" and anon.PatientID != "ANON0000"
+        window.act_deidentify_seg.setChecked(False)  # the user opts in to the identifiers
+        kept = pydicom.dcmread(window.editor.files.save_as(s, tmp_path / "seg" / "kept.dcm", wait=True),
+                               stop_before_pixels=True)
+        assert kept.get("PatientIdentityRemoved") != "YES"
     finally:
-        window.act_deidentify_seg.setChecked(False)
+        window.act_deidentify_seg.setChecked(True)
         _cleanup(window)
 
 
