@@ -224,6 +224,21 @@ class Ui:
         QApplication.sendEvent(view, ev)
 
     @staticmethod
+    def slice_pixels(window, qtbot, layer, index: int) -> tuple[np.ndarray, np.ndarray]:
+        """(labels, rgba): ``layer``'s label values on the axial slice ``index`` as drawn, and
+        the axial view's drawn pixels (int, (h, w, 4)) of that slice, the other label layers
+        hidden."""
+        for other in window.doc.layers:
+            if other.kind == "labels" and other is not layer:
+                other.visible = False
+        axial = window.axial
+        axial.set_slice(index)
+        qtbot.wait(50)
+        axial.render_now()
+        sc = axial.scene
+        return sc.plane("axial").extract(sc.canonical(layer), axial.index), axial._rgba.astype(int)
+
+    @staticmethod
     def is_gray(rgb, tol: int = 6) -> bool:
         return int(max(rgb) - min(rgb)) <= tol
 

@@ -21,7 +21,7 @@ def hit_study(tmp_path_factory):
     return Study(name="HIT phantom", images=[ex.mri], labels=[], fits=[BodyFitResult.of(ex.fit)])
 
 
-def test_predictors_hit_adds_tissue_labels_overlay_and_meshes(window, qtbot, hit_study):
+def test_predictors_hit_adds_tissue_labels_overlay_and_meshes(window, qtbot, ui, hit_study):
     from intus.plugins.hit import HitPredictor
 
     window._registry = Registry(predictors={"hit": HitPredictor()})
@@ -46,18 +46,8 @@ def test_predictors_hit_adds_tissue_labels_overlay_and_meshes(window, qtbot, hit
     assert tissues.labelmap.shape == hit_study.images[0].shape and set(np.unique(lab)) >= {0, 2, 3}
 
     # the label map's colours over the MRI: SAT drawn yellowish, outside the body left gray
-    for layer in window.doc.layers:
-        if layer.kind == "labels" and layer is not tissues:
-            layer.visible = False
     tissues.opacity = 1.0
-    axial = window.axial
-    k = int(np.argmax((lab == 3).sum(axis=(1, 2))))
-    axial.set_slice(k)
-    qtbot.wait(50)
-    axial.render_now()
-    sc = axial.scene
-    plane = sc.plane("axial").extract(sc.canonical(tissues), axial.index)
-    rgba = axial._rgba.astype(int)
+    plane, rgba = ui.slice_pixels(window, qtbot, tissues, int(np.argmax((lab == 3).sum(axis=(1, 2)))))
     sat, out = plane == 3, plane == 0
     assert sat.sum() > 10 and out.sum() > 10
     r, g, b = rgba[..., 0], rgba[..., 1], rgba[..., 2]

@@ -51,7 +51,7 @@ class HitLike:
         return {"tissues": self.pred.labels, **extras(self.pred, inputs["dxa"])}
 
 
-def test_hit_overlay_thickness_and_comparison_in_the_workbench(window, volume_study_no_mesh, dxa_study, qtbot):
+def test_hit_overlay_thickness_and_comparison_in_the_workbench(window, volume_study_no_mesh, dxa_study, qtbot, ui):
     study = volume_study_no_mesh
     study.dxa = dxa_study.dxa
     seg = study.labels[0]
@@ -87,16 +87,7 @@ def test_hit_overlay_thickness_and_comparison_in_the_workbench(window, volume_st
     assert cells["BT (1)"][0] == ""  # in neither map
 
     # the overlay: red over the tied slab, nothing where the prediction is sure
-    for l in layers:
-        if l.kind == "labels" and l is not overlay:
-            l.visible = False
-    axial = window.axial
-    axial.set_slice(10)
-    qtbot.wait(50)
-    axial.render_now()
-    sc = axial.scene
-    ov = sc.plane("axial").extract(sc.canonical(overlay), axial.index)
-    rgba = axial._rgba.astype(int)
+    ov, rgba = ui.slice_pixels(window, qtbot, overlay, 10)
     unsure, sure = ov == 4, ov == 0
     assert unsure.sum() > 20 and sure.sum() > 20
     r, g, bl = rgba[..., 0], rgba[..., 1], rgba[..., 2]
