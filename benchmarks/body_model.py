@@ -6,8 +6,8 @@ Prints, best of ``--repeat`` rounds:
 * forward pass (shape + pose -> LPS mm vertices and joints), no gradient and with a
   backward pass, for batch 1 and 16, on 1 and 2 torch threads;
 * a DXA fit (``engine.fitting.dxa.fit_dxa``) to a 1.5 mm silhouette rendered from the model
-  with a known phenotype and lying pose: seconds (target 10 s or less on 2 cores), IoU and
-  mean vertex error;
+  with a known phenotype and lying pose, its A-P extent centred on the image plane (the DXA
+  depth convention): seconds (target 10 s or less on 2 cores), IoU and mean vertex error;
 * an MRI skin fit (``engine.fitting.points.fit_points``, all four steps) to 8,000 points
   sampled on such a body: seconds (target 30 s or less), mean / 95th-percentile distance.
 
@@ -86,6 +86,10 @@ def main() -> None:
     with torch.no_grad():
         out = model(s, pose, translation_mm=torch.tensor([[3.0, 0.0, -1050.0]]))
     verts = out.vertices[0].double().numpy()
+    # the DXA depth convention (engine.fitting.dxa, engine.dxa): the body's A-P extent is
+    # centred on the image plane (y = 0 here), as the fit places its body (the mean vertex
+    # error is measured in that convention, as tests/engine/fitting/test_dxa.py does)
+    verts[:, 1] -= 0.5 * (verts[:, 1].min() + verts[:, 1].max())
     geom = coronal_geometry((1.5, 1.5), origin=(-450.0, 0.0, 0.0))
     mask = silhouette(verts, model.faces, geom, (1450, 600))
     fits = []

@@ -8,5 +8,7 @@ Qt-free and torch-free at import (thesis chapter 3; :mod:`plugins.osso` runs the
 * :mod:`.groups` -- the bone groups of the stitched-puppet refinement and their stitches;
 * :mod:`.refine` -- the refinement: per bone group an in-plane similarity fitted to the bone
   mask, carried back to the 3-D bones;
-* :mod:`.landmarks` -- bony landmarks on posed bone meshes, 2-D and 3-D.
+* :mod:`.landmarks` -- bony landmarks on posed bone meshes, 2-D and 3-D;
+* :mod:`.kinematic` -- the refined skeleton as a kinematic model (bone scales, pose, joint
+  offsets) for the ``.osim`` + ``.mot`` exports.
 """

@@ -366,7 +366,7 @@ def refine_skeleton(bones: Sequence[Mesh], joint_centres: Mapping[str, Any], bon
         prm_np, last_terms = best[1], best[2]
     transforms = _transforms(prm_np, pivots, moving)
     out_bones = current_meshes(prm_np)
-    joints = _moved_joints(jc, transforms)
+    joints = moved_joints(jc, transforms)
     progress(1.0, "skeleton refined to the bone mask")
     return RefineResult(out_bones, joints, transforms, history, last_terms, rounds, converged,
                         time.monotonic() - t0, uncovered)
@@ -377,7 +377,7 @@ def _transforms(prm: NDArray, pivots: NDArray, moving: Sequence[str]) -> dict[st
                               np.asarray(pivots[k], float)) for k, g in enumerate(moving)}
 
 
-def _moved_joints(jc: Mapping[str, NDArray], transforms: Mapping[str, GroupTransform]) -> dict[str, NDArray[np.float64]]:
+def moved_joints(jc: Mapping[str, NDArray], transforms: Mapping[str, GroupTransform]) -> dict[str, NDArray[np.float64]]:
     """Joint centres after the refinement: a stitch joint at the mean of its two groups'
     images of it, another joint with its group, the rest unchanged."""
     out = {}

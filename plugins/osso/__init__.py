@@ -6,6 +6,6 @@ Entry point (``pyproject.toml``)::
     [project.entry-points."intus.predictors"]
     osso = "intus.plugins.osso:OssoPredictor"
 """
-from .predictor import OssoPredictor, export_result, projection_labelmap, run_chain
+from .predictor import OssoPredictor, export_result, projection_labelmap, refined_kinematic_skeleton, run_chain
 
-__all__ = ["OssoPredictor", "export_result", "projection_labelmap", "run_chain"]
+__all__ = ["OssoPredictor", "export_result", "projection_labelmap", "refined_kinematic_skeleton", "run_chain"]

@@ -19,7 +19,9 @@ and the projected skeleton, one label per bone group, both on the DXA grid), ``l
 (39 bony landmarks, 3-D) and ``landmarks_px`` (their (column, row) on the DXA grid),
 ``metrics`` (:func:`engine.osso.metrics.projection_metrics` of the refined and the unrefined
 skeleton, the body fit's IoU, the refinement's report, times) and, not saved with a study,
-``skeleton`` + ``q`` (the placed kinematic skeleton and its pose, for the ``.osim``).
+``skeleton`` + ``q`` (the placed kinematic skeleton and its pose), from which, with the
+refinement's group transforms (``metrics["refinement"]["groups"]``), the ``.osim`` + ``.mot``
+of the refined skeleton are built (:func:`refined_kinematic_skeleton`).
 :func:`export_result` writes them.
 """
 from __future__ import annotations
@@ -176,6 +178,21 @@ class OssoPredictor:
         return export_result(result, folder)
 
 
+def refined_kinematic_skeleton(result: Mapping[str, Any]) -> tuple[Any, np.ndarray]:
+    """The refined skeleton of an OSSO ``result`` as a kinematic skeleton and its pose (49,)
+    (:func:`engine.osso.kinematic.refined_skeleton` of its ``skeleton``, ``q``, the
+    refinement's group transforms -- ``group_transforms`` if given, else the refinement
+    report's ``groups``; none without the refinement -- and ``joint_centres``): what the
+    ``.osim`` + ``.mot`` are written from."""
+    from intus.engine.osso.kinematic import refined_skeleton
+
+    transforms = result.get("group_transforms")
+    if transforms is None:
+        transforms = (result.get("metrics") or {}).get("refinement", {}).get("groups", {})
+    return refined_skeleton(result["skeleton"], np.asarray(result["q"], float).reshape(-1), transforms,
+                            result["joint_centres"])
+
+
 def export_result(result: Mapping[str, Any], folder: str | Path, formats: Any = ("obj", "ply", "stl", "glb")
                   ) -> dict[str, Any]:
     """Write an OSSO prediction into ``folder``: ``meshes/`` (the refined bones in each of
@@ -183,8 +200,12 @@ def export_result(result: Mapping[str, Any], folder: str | Path, formats: Any = 
     ``landmarks.json`` (3-D, LPS mm) and ``landmarks_2d.json`` (DXA (column, row) pixels),
     ``projection.nii.gz`` (the projected skeleton by bone group) and ``agreement.nii.gz``,
     ``projection.dcm`` (a DICOM-SEG on the DXA images, when the input was DICOM),
-    ``metrics.json``, and ``osso.osim`` + ``osso.mot`` (the kinematic skeleton in its fitted
-    pose, before the refinement: its in-plane moves are no joint motion). Returns the paths."""
+    ``metrics.json``, and ``osso.osim`` + ``osso.mot``: the refined skeleton as an OpenSim
+    model and its pose (:func:`engine.osso.kinematic.refined_skeleton`: the groups' scales in
+    the bones, their in-plane moves in the pose where a joint can make them and in the joint
+    offsets where not; the model's frame is the DXA's LPS frame in OpenSim axes and metres,
+    so the model posed by the ``.mot`` lands on the refined bones and its joint centres on
+    ``joints.json``). Returns the paths."""
     from intus.engine.atomic import write_text_atomic
     from intus.engine.io.nifti import write_labels
     from intus.engine.skeleton.export import write_bone_meshes, write_mot, write_osim, write_points
@@ -216,7 +237,7 @@ def export_result(result: Mapping[str, Any], folder: str | Path, formats: Any = 
     write_text_atomic(out / "metrics.json", json.dumps(result.get("metrics", {}), indent=1, default=float))
     paths["metrics"] = out / "metrics.json"
     if result.get("skeleton") is not None:
-        q = np.asarray(result["q"], float)
-        paths["osim"] = write_osim(result["skeleton"], out / "osso.osim", name="osso", exact_at=q)
+        skeleton, q = refined_kinematic_skeleton(result)
+        paths["osim"] = write_osim(skeleton, out / "osso.osim", name="osso", exact_at=q)
         paths["mot"] = write_mot(out / "osso.mot", q[None], name="osso")
     return paths

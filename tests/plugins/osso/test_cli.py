@@ -61,3 +61,46 @@ def test_intus_predict_osso_writes_bones_joints_landmarks_projection_agreement_m
     root = ET.parse(out / "osso.osim").getroot()
     assert root.tag == "OpenSimDocument" and root.find(".//BodySet") is not None
     assert (out / "osso.mot").read_text().splitlines()[0].startswith("osso")
+    # the model is the refined skeleton: read back and posed by the .mot, its joint centres are
+    # the refined ones (joints.json) and its bones the refined meshes, in the DXA's LPS frame
+    import torch
+
+    from intus.engine.io.mesh import read_mesh
+    from intus.engine.skeleton.export import read_mot
+    from intus.engine.skeleton.geometry import opensim_to_lps, read_mesh_arrays
+    from intus.engine.skeleton.kinematics import fk, tree_from_osim
+    from intus.engine.skeleton.osim import load_osim
+
+    model = load_osim(out / "osso.osim")
+    tree = tree_from_osim(model)
+    names, _, vals = read_mot(out / "osso.mot")
+    res = fk(tree, torch.as_tensor(vals[:, [names.index(c) for c in tree.coordinate_names]]))
+    centres = opensim_to_lps(res.joint_centres[0].numpy())
+    err = {j: float(np.linalg.norm(centres[i] - joints[j])) for i, j in enumerate(res.joint_names)
+           if not j.startswith("scapulothoracic")}  # OpenSim's frame there: the sphere's centre
+    assert max(err.values()) < 1.0, err  # measured 0.004 mm (the spine's translation splines)
+    femur = next(a for a in model.body("femur_r").meshes if "r_femur" in a.file)
+    v, _ = read_mesh_arrays(femur.path)
+    t = res.body("femur_r")[0].numpy()
+    posed = opensim_to_lps(((femur.scale * v) @ femur.offset[:3, :3].T + femur.offset[:3, 3]) @ t[:3, :3].T + t[:3, 3])
+    refined = read_mesh(out / "meshes" / "r_femur.ply").vertices
+    assert float(np.abs(np.sort(posed, 0) - np.sort(refined, 0)).max()) < 0.5
+    assert m["refinement"]["groups"]["femur_r"]["scale"] != 1.0  # it was refined (moved)
+    # and so in OpenSim 4.6 itself
+    import opensim
+
+    osm = opensim.Model(str(out / "osso.osim"))
+    state = osm.initSystem()
+    coords = osm.getCoordinateSet()
+    for name, value in zip(names, vals[0]):
+        coords.get(name).setValue(state, float(value), False)
+    osm.assemble(state)
+    osm.realizePosition(state)
+    js = osm.getJointSet()
+    err = {}
+    for i in range(js.getSize()):
+        name = js.get(i).getName()
+        if name in joints and not name.startswith("scapulothoracic"):
+            p = js.get(i).getChildFrame().getPositionInGround(state)
+            err[name] = float(np.linalg.norm(opensim_to_lps(np.array([p.get(k) for k in range(3)])) - joints[name]))
+    assert len(err) == len(joints) - 2 and max(err.values()) < 1.0, err  # measured 0.014 mm
