@@ -18,6 +18,9 @@ result kind, e.g. OSSO or HIT predictions, is one more builder in :data:`SECTION
   corrections made by hand (:func:`corrections_table`; also a row under provenance);
 * ``osso``: each OSSO prediction's agreement with the DXA bone mask (:data:`OSSO_METRICS`,
   refined and before the refinement) and its agreement map drawn with its legend;
+* ``measurements``: the clinician's rulers, angles and landmark points saved with the study
+  (:mod:`engine.measurements`): kind, name, value with its unit, the scan and slice plane it
+  was made on, its points (LPS mm);
 * ``quality``: each fit's metrics and the flags raised;
 * ``provenance``: Intus version, methods, parameters, model files with SHA-256.
 
@@ -460,6 +463,48 @@ def osso_section(ctx: ReportContext) -> Section | None:
     return sec
 
 
+# -- the clinician's measurements ----------------------------------------------------------
+_KIND_NAMES = {"distance": "Distance", "angle": "Angle", "point": "Landmark point"}
+#: slice planes a measurement can lie on: (name, LPS axis held constant)
+_PLANES = (("axial", 2), ("coronal", 1), ("sagittal", 0))
+
+
+def measurement_plane(m: Any, tol_mm: float = 1e-3) -> str:
+    """Where measurement ``m`` (:class:`engine.measurements.Measurement`) was made, as the
+    report says it: ``"DXA (coronal projection)"`` for the DXA; for the volume scans the
+    slice plane(s) its points share (``"axial slice z = 120.0 mm"``; several when the points
+    lie on more than one, e.g. a vertical ruler on a coronal slice), ``"volume (3-D)"`` when
+    they share none, and ``"volume"`` for a single point (its coordinates say where)."""
+    if m.space == "dxa":
+        return "DXA (coronal projection)"
+    p = np.asarray(m.points, float)
+    if len(p) < 2:
+        return "volume"
+    found = [f"{name} slice {'xyz'[ax]} = {fmt(float(p[0, ax]))} mm" for name, ax in _PLANES
+             if float(np.ptp(p[:, ax])) <= tol_mm]
+    return " / ".join(found) if found else "volume (3-D)"
+
+
+def measurements_section(ctx: ReportContext) -> Section | None:
+    """The study's measurements (rulers, angles, landmark points), in the study's order: one
+    row each with its kind, name, value (distance mm / angle degrees, 1 decimal), the scan and
+    slice it was made on (:func:`measurement_plane`) and its points (LPS mm, 1 decimal)."""
+    ms = list(getattr(ctx.study, "measurements", None) or [])
+    if not ms:
+        return None
+    rows, values = [], []
+    for m in ms:
+        value = "-" if m.kind == "point" else f"{fmt(m.value)} {m.unit}"
+        where = measurement_plane(m)
+        rows.append([_KIND_NAMES.get(m.kind, m.kind), m.name, value, where,
+                     "; ".join(_point(v) for v in np.asarray(m.points, float))])
+        values.append({**m.to_dict(), "plane": where})
+    table = Table("Measurements", ["Kind", "Name", "Value", "Scan / slice", "Points (LPS mm)"], rows,
+                  note="Made by hand on the study's scans (ruler, angle and landmark tools) and saved with the "
+                       "study. An angle's middle point is its vertex.")
+    return Section("measurements", "Measurements", tables=[table], values={"measurements": values})
+
+
 # -- fit quality -----------------------------------------------------------------------------
 _METRIC_NAMES = {"iou": ("IoU with the skin mask", 3), "boundary_mm": ("Mean outline distance (mm)", 1),
                  "mean_mm": ("Mean surface distance (mm)", 1), "p95_mm": ("95th percentile distance (mm)", 1),
@@ -564,7 +609,7 @@ def figures_section(ctx: ReportContext) -> Section | None:
 #: the section builders, in report order; a new result kind adds its builder here
 SECTION_BUILDERS: list[Callable[[ReportContext], Section | None]] = [
     subject_section, scans_section, dxa_section, body_section, tissues_section, skeleton_section,
-    osso_section, quality_section, figures_section, provenance_section,
+    osso_section, measurements_section, quality_section, figures_section, provenance_section,
 ]
 
 
