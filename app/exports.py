@@ -65,20 +65,36 @@ def skeleton_result(layer: Layer) -> dict[str, Any] | None:
     return result if isinstance(result, dict) and "joint_centres" in result else None
 
 
-def export_osim(result: dict[str, Any], folder: str | Path, name: str = "skel") -> dict[str, Any]:
+def export_osim(result: dict[str, Any], folder: str | Path, name: str = "skel", predictor: Any = None
+                ) -> dict[str, Any]:
     """``<name>.osim`` (+ ``Geometry/``) and ``<name>.mot`` of a skeleton prediction into
-    ``folder`` (no bone meshes: those are their own export)."""
+    ``folder`` (no bone meshes: those are their own export); the model and pose are
+    :func:`engine.predictors.opensim_model` of the prediction's ``predictor`` (OSSO: refined)."""
     from intus.engine.errors import InputError
+    from intus.engine.predictors import opensim_model
     from intus.engine.skeleton.export import write_mot, write_osim
 
     if "skeleton" not in result:
         raise InputError("this prediction has no OpenSim model (a published-SKEL prediction, or one "
                          "reopened from a study: its .osim is in the study's predictions/ folder)", folder)
+    skeleton, q = opensim_model(predictor, result)
     out = Path(folder)
     out.mkdir(parents=True, exist_ok=True)
-    qs = np.atleast_2d(np.asarray(result["q"], float))
-    return {"osim": write_osim(result["skeleton"], out / f"{name}.osim", name=name, exact_at=qs[0]),
+    qs = np.atleast_2d(np.asarray(q, float))
+    return {"osim": write_osim(skeleton, out / f"{name}.osim", name=name, exact_at=qs[0]),
             "mot": write_mot(out / f"{name}.mot", qs, name=name)}
+
+
+def _predictor_of(win: Any, layer: Layer) -> Any:
+    """The registered predictor that made the layer's prediction (None if it is not installed)."""
+    pred = getattr(layer, "prediction", None) or getattr(getattr(layer, "group", None), "prediction", None)
+    name = getattr(pred, "predictor", None)
+    from intus.engine.errors import ModelError
+
+    try:
+        return win.registry.get(name) if name else None
+    except ModelError:  # not installed here: the result's own skeleton
+        return None
 
 
 def screenshot(view: Any, path: str | Path, scale: int = 1) -> Path:
@@ -157,7 +173,9 @@ def export_model(win: Any, layer: Layer, folder: str | Path | None = None) -> An
     folder = folder or _folder(win, "Export OpenSim model into folder")
     if result is None or folder is None:
         return None
-    return _run(win, "export the OpenSim model", lambda: export_osim(result, folder))
+    predictor = _predictor_of(win, layer)
+    name = getattr(predictor, "name", None) or "skel"
+    return _run(win, "export the OpenSim model", lambda: export_osim(result, folder, name, predictor))
 
 
 def export_joints(win: Any, layer: Layer, path: str | Path | None = None) -> Any:

@@ -260,6 +260,16 @@ class Predictor(Protocol):
         ...
 
 
+def opensim_model(predictor: Any, result: Mapping[str, Any]) -> tuple[Any, Any]:
+    """The kinematic skeleton and pose (``(skeleton, q)``) a skeleton prediction exports as
+    ``.osim`` + ``.mot``: the predictor's own ``opensim(result)`` when it has one (OSSO: the
+    skeleton after its refinement to the bone image), else the result's ``skeleton`` and ``q``."""
+    own = getattr(predictor, "opensim", None)
+    if callable(own):
+        return own(result)
+    return result["skeleton"], result["q"]
+
+
 def export_prediction(predictor: Predictor, result: Mapping[str, Any], folder: str | Path) -> dict[str, Any]:
     """Write a prediction with the predictor's own ``export(result, folder)`` when it has one,
     else its mesh and label-map outputs as PLY / NIfTI files; returns what was written."""

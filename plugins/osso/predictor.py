@@ -177,6 +177,10 @@ class OssoPredictor:
     def export(self, result: Mapping[str, Any], folder: str | Path) -> dict[str, Any]:
         return export_result(result, folder)
 
+    def opensim(self, result: Mapping[str, Any]) -> tuple[Any, np.ndarray]:
+        """What the GUI's "Export scaled OpenSim model" writes: the refined skeleton."""
+        return refined_kinematic_skeleton(result)
+
 
 def refined_kinematic_skeleton(result: Mapping[str, Any]) -> tuple[Any, np.ndarray]:
     """The refined skeleton of an OSSO ``result`` as a kinematic skeleton and its pose (49,)

@@ -82,3 +82,19 @@ def test_predictors_osso_on_the_demo_dxa_adds_the_agreement_map_projection_and_b
     agree.visible = False
     col, row = interior_pixel(classes, PREDICTION_ONLY)
     assert ui.is_gray(colour_near(ui, bv, bv.widget_pos_at_world(g.index_to_world((col, row, 0)))))
+
+    # Export scaled OpenSim model on the bones: the refined skeleton (the predictor's
+    # opensim()), the same pose as the prediction folder's osso.mot
+    from intus.app.exports import export_model
+    from intus.engine.skeleton.export import read_mot
+    from intus.plugins.osso import refined_kinematic_skeleton
+
+    export_model(window, bones, folder=tmp_path / "osim")
+    qtbot.waitUntil(lambda: not window.runner.active, timeout=120000)
+    assert not [x for x in window.notifications if x[0] == "error"], window.notifications
+    names, _, q = read_mot(tmp_path / "osim" / "osso.mot")
+    _, q_refined = refined_kinematic_skeleton(pred.result)
+    np.testing.assert_allclose(q[0], q_refined, atol=1e-5)
+    assert (tmp_path / "osim" / "osso.osim").is_file() and len(names) == q.shape[1]
+    unrefined = np.asarray(pred.result["q"], float).reshape(-1)
+    assert not np.allclose(q_refined, unrefined)  # the refinement moved joints
