@@ -453,10 +453,16 @@ class SubjectSkeleton:
         return world, centres, out
 
     def bone_meshes(self, q: Any = None) -> list[Mesh]:
-        """Posed bone meshes in world LPS mm (default: rest pose)."""
+        """Posed bone meshes in world LPS mm (default: rest pose), placed by :attr:`world`
+        like :meth:`joint_centres_mm` (its rotation included: a skeleton fitted to a turned body)."""
         qt = torch.as_tensor(self.q_rest if q is None else q, dtype=torch.float64).reshape(1, -1)
         n = len(POSE_DOF)
-        return self.model.world_meshes(qt[:, :n], qt[:, n:], translation_mm=self.world.translation_mm)
+        w = self.world
+        if np.allclose(w.rotation, OPENSIM_TO_LPS) and w.scale == MODEL_TO_MM:
+            return self.model.world_meshes(qt[:, :n], qt[:, n:], translation_mm=w.translation_mm)
+        meshes = self.model.world_meshes(qt[:, :n], qt[:, n:])  # 1000 OPENSIM_TO_LPS model
+        a = (w.scale / MODEL_TO_MM) * (np.asarray(w.rotation, float) @ OPENSIM_TO_LPS.T)
+        return [Mesh(m.vertices @ a.T + w.translation_mm, m.faces, name=m.name, color=m.color) for m in meshes]
 
     def measurements_mm(self, q: Any = None) -> dict[str, float]:
         """ANSUR-style bony measurements of the skeleton (mm), heights along +Y (up):

@@ -228,3 +228,26 @@ def test_rest_pose_is_independent_of_the_thread_count_and_stable_under_tiny_chan
             err = max(float(np.linalg.norm(a[k] - b[k])) for k in a)
             assert err < tol, (q is None, err)
         assert np.abs(other.q_rest - one.q_rest).max() < 1e-4
+
+
+def test_bone_meshes_follow_the_world_rotation_like_the_joint_centres(rig):
+    """A skeleton placed in a turned body (``world`` rotated, as the skel predictor places it):
+    its bone meshes turn with its joint centres (the bones were once left unturned)."""
+    import dataclasses
+
+    from intus.engine.body.model import WorldTransform
+
+    sk = rig.skeleton
+    w = sk.world
+    c, s = np.cos(0.4), np.sin(0.4)
+    r = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]) @ np.array([[1.0, 0, 0], [0, np.cos(0.2), -np.sin(0.2)],
+                                                                      [0, np.sin(0.2), np.cos(0.2)]])
+    t = np.array([12.0, -40.0, 300.0])
+    turned = dataclasses.replace(sk, world=WorldTransform(r @ w.rotation, t, w.scale))
+    move = lambda x: (np.asarray(x) - w.translation_mm) @ r.T + t  # noqa: E731
+    for a, b in zip(sk.bone_meshes(), turned.bone_meshes()):
+        assert a.name == b.name
+        np.testing.assert_allclose(b.vertices, move(a.vertices), atol=1e-6)
+    ja, jb = sk.joint_centres_mm(), turned.joint_centres_mm()
+    for k in ja:
+        np.testing.assert_allclose(jb[k], move(ja[k]), atol=1e-6)
