@@ -23,7 +23,9 @@ that the DXA images, in the DXA's world frame): the 3-D error of the 39 bony lan
 in-plane (coronal) part, its mean signed and absolute part per LPS axis (and the signed
 A-P part per landmark), and the mean symmetric surface distance per bone (vertex to nearest
 vertex, same BSM topology). Times: the whole OSSO prediction (masks, body fit, skeleton,
-refinement) per subject, wall clock, torch on one thread, on the shared machine.
+refinement) per subject, wall clock, torch on one thread, on the shared machine, and the
+process's CPU time for the same (``predict_cpu_s``: the wall time of an idle core; the wall
+clock of a loaded machine is up to twice it).
 
 Per-subject rows go to ``~/.cache/intus/benchmarks/osso_dxa_subjects.jsonl`` as they finish
 (a rerun with the same settings continues from them); the summary to
@@ -124,9 +126,9 @@ def run_subject(seed: int, index: int, sex: str, pixel_mm: float, pose: str | No
     ph, posed = phantom(seed, index, sex, pixel_mm, pose)
     t_ph = time.monotonic() - t
     dxa = ph.dxa
-    t = time.monotonic()
+    t, c = time.monotonic(), time.process_time()
     res = run_chain(dxa, keep_unrefined=True)
-    t_pred = time.monotonic() - t
+    t_pred, c_pred = time.monotonic() - t, time.process_time() - c
     from intus.engine.segmentation.dxa import dxa_masks
 
     mb = dxa_masks(dxa).array[0] == 2  # the M_B the chain used (deterministic)
@@ -139,7 +141,7 @@ def run_subject(seed: int, index: int, sex: str, pixel_mm: float, pose: str | No
         rows["template"] = evaluate(tb, truth, mb, dxa.geometry)
     s = ph.subject
     return {"index": index, "sex": s.sex, "bmi": float(s.bmi), "stature_mm": float(s.stature_mm), "posed": posed,
-            "phantom_s": t_ph, "predict_s": t_pred, "times_s": res["metrics"]["times_s"],
+            "phantom_s": t_ph, "predict_s": t_pred, "predict_cpu_s": c_pred, "times_s": res["metrics"]["times_s"],
             "body_fit_iou": res["metrics"]["body_fit_iou"],
             "refine_rounds": res["metrics"]["refinement"].get("rounds"),
             "refine_converged": res["metrics"]["refinement"].get("converged"), "methods": rows}
@@ -190,6 +192,9 @@ def summarise(rows: list[dict[str, Any]]) -> dict[str, Any]:
             v = [r["times_s"].get(k, 0.0) for r in rows]
             out["predict_s"][k] = float(np.mean(v))
         out["refine_converged_share"] = float(np.mean([bool(r["refine_converged"]) for r in rows]))
+        c = np.array([r.get("predict_cpu_s", np.nan) for r in rows], float)
+        if np.isfinite(c).all():  # CPU time of the process: what a prediction costs on an idle core
+            out["predict_cpu_s"] = {"mean": float(c.mean()), "median": float(np.median(c)), "max": float(c.max())}
     return out
 
 

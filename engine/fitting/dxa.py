@@ -20,9 +20,10 @@ limbs and trunk, and a world translation::
   and the head tilt in the coronal plane, so that arms away from the trunk, legs apart or a
   tilted head start in the right basin), with ``DxaFitOptions(pose_init=False)`` (or when no
   estimate is found) a fixed lying pose (arms along the body, hands a little away from the
-  thighs, legs straight); ``E_hand``: the hand centres stay in the coronal plane of the
-  mid-thighs (A-P offset, which the silhouette cannot see) and, with the fixed lying pose
-  only, near the mid-thigh height.
+  thighs, legs straight); ``E_hand``: the hand centres do not sink behind the coronal plane
+  of the mid-thighs (the table side, 20 mm) but may rise in front of it (an elbow flexed out
+  of the plane, seen only as a foreshortened forearm; ``hand_anterior_mm``) and, with the
+  fixed lying pose only, stay near the mid-thigh height.
 
 Depth: the projection cannot see the body's A-P position. The fit puts the body where the
 DXA geometry says the image plane is (:mod:`engine.dxa`): the fitted skin's A-P extent is
@@ -33,8 +34,9 @@ body's mid-depth, so the two conventions agree; a scanner file's origin carries 
 height, and there the depth is only defined up to this convention.
 
 Two Adam stages (placement + limbs + height first, then everything) on the mask resampled
-to ``work_spacing_mm``. The metric is the IoU of the rasterised projected body against M_S
-at full resolution; fits below ``flag_below_iou`` are returned flagged with a reason
+to ``work_spacing_mm``; each stage's rates ramp up over ``warmup_steps`` and it stops once
+its energy is flat (``converge_tol``; the iteration counts are caps). The metric is the IoU
+of the rasterised projected body against M_S at full resolution; fits below ``flag_below_iou`` are returned flagged with a reason
 (published STAR fits reach 0.94-0.95 mean IoU on cohort DXA).
 """
 from __future__ import annotations
@@ -90,6 +92,21 @@ class DxaFitOptions:
     #: start (and centre the pose prior) at the pose estimated from the silhouette
     #: (:func:`engine.fitting.dxa_pose.estimate_dxa_pose`) instead of the fixed lying pose
     pose_init: bool = True
+    #: each stage's learning rates ramp up linearly over this many steps (a fresh Adam's
+    #: first steps move every parameter by its full rate, sign of the gradient: without the
+    #: ramp stage 2's first step threw the stage-1 fit off, its energy 5 to 65 times higher,
+    #: and it spent ~50 steps coming back)
+    warmup_steps: int = 10
+    #: a stage stops once the mean energy of its last 10 steps lies less than this (relative)
+    #: below the mean of the 10 before (:class:`engine.fitting.common.Convergence`); the
+    #: iteration counts stay the caps
+    converge_tol: float = 1e-3
+    #: the hand prior's spread (mm) for a hand anterior of the mid-thigh plane (posterior of
+    #: it, the table side: 20 mm). Wide by default, so that the silhouette decides: an elbow
+    #: flexed out of the coronal plane foreshortens the forearm in the projection, and the fit
+    #: lifts the hand to match (OSSO on 8 posed phantoms, seed 1313: the 3-D landmark error
+    #: 33 mm with the symmetric 20 mm of before, 20 mm with this)
+    hand_anterior_mm: float = 1000.0
 
 
 @dataclass
@@ -353,8 +370,9 @@ def _fit_dxa(mask, geometry, model, landmarks, sex, height_m, options, progress,
                 mid = 0.5 * (j[lmj[f"hip.{side}"]] + j[lmj[f"knee.{side}"]])
                 hand = v[hand_v[side]].mean(0)
                 d = hand - mid
-                depth = d @ normal_t
-                eh = eh + (depth / 20.0) ** 2
+                depth = d @ normal_t  # + posterior (the projection runs along +P)
+                eh = eh + (depth.clamp(min=0.0) / 20.0) ** 2 + (
+                    depth.clamp(max=0.0) / opts.hand_anterior_mm) ** 2
                 if pose_estimate is None:  # the fixed lying pose: the hands also near mid-thigh height
                     eh = eh + ((d - depth * normal_t).norm() / 300.0) ** 2
         e["hand"] = opts.w_hand * eh
@@ -376,12 +394,12 @@ def _fit_dxa(mask, geometry, model, landmarks, sex, height_m, options, progress,
     it = 0
     stages: list[dict[str, Any]] = []
     for stage, n in ((1, n1), (2, n2)):
-        conv = Convergence()  # stops the stage once flat; n stays the cap
+        conv = Convergence(tol=opts.converge_tol)  # stops the stage once flat; n stays the cap
         groups = [{"params": [dpose], "lr": opts.lr_pose},
                   {"params": [trans], "lr": opts.lr_translation_mm},
                   {"params": [shape_p], "lr": opts.lr_shape}]
         opt = torch.optim.Adam(groups)
-        sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, max(n, 1), eta_min=0.1 * opts.lr_pose)
+        sched = torch.optim.lr_scheduler.LambdaLR(opt, _rate_schedule(max(n, 1), opts.warmup_steps))
         shape_grad_mask = torch.zeros_like(shape_p)
         if hname is not None:
             shape_grad_mask[0, names.index(hname)] = 1.0
@@ -435,6 +453,15 @@ def _fit_dxa(mask, geometry, model, landmarks, sex, height_m, options, progress,
     return DxaFit(model.name, model.shape_to_dict(shape_final), pose[0].double().numpy(),
                   trans.detach().double().numpy(), transform, verts, joints, np.asarray(faces, np.int64),
                   flagged, reason, metrics, iou=score, history=history, skin_mask=full_mask)
+
+
+def _rate_schedule(n: int, warmup: int):  # type: ignore[no-untyped-def]
+    """The learning-rate factor at step ``k`` of a stage of ``n`` steps: a linear ramp over
+    ``warmup`` steps times a cosine from 1 down to 0.1 at ``n``."""
+    def factor(k: int) -> float:
+        ramp = min(1.0, (k + 1) / warmup) if warmup > 0 else 1.0
+        return ramp * (0.1 + 0.45 * (1.0 + np.cos(np.pi * min(k, n) / n)))
+    return factor
 
 
 def _boundary_distance_mm(a: NDArray, b: NDArray, geometry: Geometry) -> float:

@@ -59,6 +59,23 @@ def test_recovers_a_synthetic_male_silhouette(anny, male_fit):
     assert set(np.unique(agree)) <= {0, 1, 2, 3} and (agree == 3).sum() > 0.9 * mask.sum()
 
 
+def test_the_fit_stops_on_convergence_and_keeps_lying_hands_down(anny, male_fit):
+    fit, verts, mask = male_fit
+    opts = DxaFitOptions()
+    stages = fit.metrics["stages"]
+    # stage 2 stopped once flat, before its cap (measured: 70 of 100 steps)
+    assert stages[1]["converged"] and stages[1]["iterations"] < opts.stage2_iterations
+    # the rate ramp: starting stage 2 does not throw the stage-1 fit off (measured here: the
+    # energy at most 1.7 x the stage-1 end; 65 x without the ramp, warmup_steps=0)
+    n1 = stages[0]["iterations"]
+    assert max(fit.history[n1:]) <= 3.0 * fit.history[n1 - 1]
+    # hands free to rise in front of the thighs, but these lie in the plane: not lifted
+    # (measured 0.6 and 1.3 mm A-P from the truth)
+    for side in ("L", "R"):
+        idx = anny.part_vertices(f"hand.{side}")
+        assert abs(fit.vertices[idx, 1].mean() - verts[idx, 1].mean()) < 10.0
+
+
 def test_landmarks_and_height_tighten_a_female_fit(anny):
     truth = dict(gender=0.9, age=0.79, muscle=0.4, weight=0.3, height=0.6, proportions=0.6)
     verts, joints, mask = _subject(anny, truth, arm=(12.0, 18.0), tweak=-0.04, shift=(-8.0, -1030.0))

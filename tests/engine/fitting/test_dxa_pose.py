@@ -79,6 +79,28 @@ def test_fit_starts_from_the_estimate(posed, anny):
     assert joint_error(fits[True]) <= joint_error(fits[False]) + 2.0
 
 
+def test_a_flexed_elbow_lifts_the_fitted_hand(posed, anny):
+    """The phantom's elbows are flexed out of the coronal plane (the lying rig's 9-14 degrees
+    plus the drawn 0-25), its wrists 40-115 mm in front of the elbows; the silhouette shows
+    it only as a foreshortened forearm. The fit lets the hands rise in front of the thighs
+    (``hand_anterior_mm``) and gets the wrists' depth closer than the symmetric prior.
+    Measured (mean |error| of the wrist's A-P offset from the hip, mm, free / symmetric):
+    seed 7 36.6 / 77.3, seed 8 11.1 / 85.8, seed 9 27.5 / 95.5."""
+    from intus.engine.fitting.dxa import DxaFitOptions, fit_dxa
+
+    mask, geom = posed.dxa_masks.array[0] > 0, posed.dxa_masks.geometry
+    truth = {k: np.asarray(v) for k, v in posed.tissues.joints.items()}
+    errors = {}
+    for label, opts in (("free", DxaFitOptions()), ("symmetric", DxaFitOptions(hand_anterior_mm=20.0))):
+        fit = fit_dxa(mask, geom, anny, sex=posed.subject.sex, height_m=posed.dxa.height_m, options=opts)
+        lm = anny.landmarks
+        # the wrist's A-P offset from the hip joint (the table shifts the whole body alike)
+        errors[label] = [abs((fit.joints[lm[f"wrist.{s}"]] - fit.joints[lm[f"hip.{s}"]])[1]
+                             - (truth[f"wrist.{s}"] - truth[f"hip.{s}"])[1]) for s in ("L", "R")]
+    assert np.mean(errors["free"]) < np.mean(errors["symmetric"]) - 15.0
+    assert np.mean(errors["free"]) < 60.0
+
+
 def test_pose_from_angles_gives_the_model_angles(anny):
     target = {"shoulder_abduction_l": 50.0, "shoulder_abduction_r": 20.0, "forearm_abduction_l": 60.0,
               "forearm_abduction_r": 25.0, "hip_abduction_l": 15.0, "hip_abduction_r": 5.0,
