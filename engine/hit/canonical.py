@@ -192,8 +192,11 @@ class _Biharmonic:
 
     @staticmethod
     def _dist(x: NDArray, s: NDArray) -> NDArray[np.float64]:
-        d2 = (x * x).sum(1)[:, None] + (s * s).sum(1)[None] - 2.0 * (x @ s.T)
-        return np.sqrt(np.maximum(d2, 0.0))
+        d2 = x @ (-2.0 * s.T)  # |x|^2 + |s|^2 - 2 x.s, in place (one block-sized array)
+        d2 += (x * x).sum(1)[:, None]
+        d2 += (s * s).sum(1)[None]
+        np.maximum(d2, 0.0, out=d2)
+        return np.sqrt(d2, out=d2)
 
     def __call__(self, points: NDArray) -> NDArray[np.float64]:
         x = (np.asarray(points, float) - self.centre) / self.scale
@@ -201,7 +204,7 @@ class _Biharmonic:
         step = max(1, 2 ** 22 // len(self.sites))  # about 32 MB of kernel values per block
         for i in range(0, len(x), step):
             xi = x[i:i + step]
-            out[i:i + step] = -self._dist(xi, self.sites) @ self.w + self.c[0] + xi @ self.c[1:]
+            out[i:i + step] = self.c[0] + xi @ self.c[1:] - self._dist(xi, self.sites) @ self.w
         return out
 
 
