@@ -18,7 +18,10 @@ at random, sexes in their ANSUR proportions; the learned skeleton was trained on
    (:mod:`engine.skeleton.learned`), its raw bony measurements (no calibration here):
    femur = trochanterion height - lateral femoral epicondyle height, tibia = tibiale height -
    lateral malleolus height, humerus = acromion-radiale, forearm = radiale-stylion,
-   bi-acromial and bicristal breadth (:meth:`SubjectSkeleton.measurements_mm`).
+   bi-acromial and bicristal breadth (:meth:`SubjectSkeleton.measurements_mm`), and the six
+   bony landmark heights above the fitted body's lowest vertex
+   (:func:`engine.skeleton.shape.bony_heights_mm`; in the learned shape vector since its
+   height shifts).
 3. **Intus, rules** (``skeleton="rules"``): the rule-based placement alone.
 4. **Linear regression** from the same inputs (and sex), trained on the whole training half.
 5. **The body model's own rig joints** (Anny bone heads of the fitted body): femur = hip -
@@ -64,29 +67,25 @@ RICH_ALPHAS = (1e-3, 1e-2, 3e-2, 0.1, 0.3, 1.0, 3.0, 10.0)
 
 def load_rich_model(cache: Path, train_rows: dict, fit, features):
     """The second row's learned regressor: ridge (strength per vector component by 5-fold CV
-    on the linearised measurements) from the body features of the training subjects' fitted
-    bodies (saved by ``intus train skeleton`` in the cache) and their :data:`RICH`
-    measurements to the skeleton vector; None when no saved training set matches."""
+    on the skeletons linearised about their fitted vectors, as ``intus train skeleton`` does:
+    :func:`engine.skeleton.learned.cross_validate`) from the body features of the training
+    subjects' fitted bodies (saved by ``intus train skeleton`` in the cache) and their
+    :data:`RICH` measurements to the skeleton vector; None when no saved training set matches."""
+    from intus.engine.skeleton.learned import TARGETS, VECTOR, cross_validate
+
     files = sorted(cache.glob("training_set_n*_s0.npz"), key=lambda f: int(f.name.split("_n")[1].split("_")[0]))
     if not files:
         print("no saved training set: run 'intus train skeleton' first (second row left out)")
         return None
     z = np.load(files[-1], allow_pickle=False)
-    if tuple(str(f) for f in z["features"]) != tuple(features):
-        print(f"{files[-1].name} has other features (second row left out)")
+    if (tuple(str(f) for f in z["features"]) != tuple(features) or "jac" not in z.files
+            or tuple(str(f) for f in z["vector"]) != VECTOR or tuple(str(f) for f in z["targets"]) != TARGETS):
+        print(f"{files[-1].name} has other features or another skeleton vector (second row left out)")
         return None
     x = np.c_[z["x"], [[float(train_rows[int(i)][k]) for k in RICH] for i in z["ids"]]]
-    v, truth, m_rules = z["v"], z["truth"], z["m_rules"]
-    fold = np.random.default_rng(0).permutation(np.arange(len(x)) % 5)
-    errs = []
-    for a in RICH_ALPHAS:
-        vp = np.empty_like(v)
-        for f in range(5):
-            vp[fold == f] = fit(x[fold != f], v[fold != f], a).predict(x[fold == f])
-        errs.append(np.abs(m_rules * np.exp(vp) - truth).mean(0))
-    alpha = np.array([RICH_ALPHAS[i] for i in np.argmin(errs, 0)])
+    alpha = cross_validate(x, z["v"], z["m_fit"], z["jac"], z["truth"], RICH_ALPHAS, 5, 0)["alpha"]
     print(f"second row: learned regressor on {len(x)} training bodies + {len(RICH)} more inputs, alpha {alpha}")
-    return fit(x, v, alpha)
+    return fit(x, z["v"], alpha)
 
 
 def bodies_path(samples: int, seed: int) -> Path:

@@ -55,6 +55,16 @@ def ansur_truth(row: dict) -> dict[str, float]:
             "biacromial": f("biacromialbreadth"), "bicristal": f("bicristalbreadth")}
 
 
+def ansur_targets(row: dict) -> NDArray[np.float64]:
+    """The learned skeleton's targets of one subject (mm, :data:`engine.skeleton.learned.TARGETS`
+    order): :func:`ansur_truth`'s six quantities, then the six bony heights of
+    :data:`engine.skeleton.shape.HEIGHTS` (ANSUR column names: standing, from the floor)."""
+    from .shape import HEIGHTS
+
+    t = ansur_truth(row)
+    return np.array([t[q] for q in QUANTITIES] + [float(row[h]) for h in HEIGHTS])
+
+
 def ansur_inputs(row: dict) -> dict[str, float]:
     """The outside measurements of :data:`INPUTS` (mm; weight in kg)."""
     out = {k: float(row[k]) for k in INPUTS}

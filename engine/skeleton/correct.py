@@ -6,9 +6,9 @@ A user moves one of the skel predictor's joint centres (``{BSM joint: (3,) mm}``
 where the image shows it; :class:`SkeletonCorrector` re-solves the skeleton with every
 constraint given so far. The unknowns are the 49 tree coordinates ``q`` (46 pose DOF, rad,
 and the root translation, m, model frame) and a change ``dv`` of the learned skeleton shape
-vector (:data:`engine.skeleton.learned.VECTOR`, log factors of femur, tibia, humerus,
-forearm, bi-acromial and bicristal: :func:`~engine.skeleton.learned.apply_vector` of the
-predicted skeleton, so ``dv = 0`` is the prediction). The energy, a sum of squares, in
+vector's log factors (:data:`engine.skeleton.learned.VECTOR`'s first six: femur, tibia, humerus,
+forearm, bi-acromial and bicristal; its height shifts stay as predicted:
+:func:`~engine.skeleton.learned.apply_vector` of the predicted skeleton, so ``dv = 0`` is the prediction). The energy, a sum of squares, in
 world LPS mm::
 
     E = sum_c |P_c(q, dv) - T_c|^2 / s_c^2                      the constraints (s_c = 1 mm)
@@ -202,7 +202,7 @@ class SkeletonCorrector:
     Not thread-safe: one corrector per prediction, used from one thread at a time."""
 
     def __init__(self, skeleton: Any, q: Any, options: CorrectionOptions | None = None) -> None:
-        from .learned import PRIOR_SD, VECTOR
+        from .learned import N_LOG, PRIOR_SD
 
         if skeleton is None or not hasattr(skeleton, "bony"):
             raise ModelError("this prediction has no Intus skeleton to correct (a published SKEL, or a "
@@ -214,7 +214,8 @@ class SkeletonCorrector:
         if self.q0.shape != (n,):
             raise InputError(f"the skeleton's pose has {self.q0.size} coordinates, not {n}")
         self.n_q = n
-        self.n_v = len(VECTOR) if self.options.shape else 0
+        # the lengths and breadths (log factors); the vector's height shifts stay as predicted
+        self.n_v = N_LOG if self.options.shape else 0
         self.shape_sd = float(self.options.shape_sd or PRIOR_SD)
         self._base = _Points(skeleton)
         self.names = self._base.names
@@ -246,14 +247,14 @@ class SkeletonCorrector:
     # -- shape ------------------------------------------------------------------------------------
     def _stretch(self, dv: NDArray, meshes: bool = True) -> tuple[Any, _Points]:
         """The prediction's skeleton changed by ``dv`` (cached for the last ``dv``)."""
-        from .learned import apply_vector
+        from .learned import VECTOR, apply_vector
 
         if not dv.any():
             return self.skeleton, self._base
         key = dv.tobytes()
         if self._stretched is not None and self._stretched[0] == key:
             return self._stretched[1], self._stretched[2]
-        sk = apply_vector(self.skeleton, dv, meshes)
+        sk = apply_vector(self.skeleton, np.r_[dv, np.zeros(len(VECTOR) - len(dv))], meshes)
         pts = _Points(sk)
         if meshes:
             self._stretched = (key, sk, pts)

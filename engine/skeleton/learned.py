@@ -1,17 +1,34 @@
 """The skeleton learned from ANSUR II: a skeleton shape vector, its per-subject fit, and a
 regressor from the body's outside to it (after OSSO, thesis chapter 3).
 
-**Skeleton shape vector** (:data:`VECTOR`, dimensionless): per ANSUR bony quantity the log of
-the factor by which the rule-based skeleton (:func:`engine.skeleton.placement.place_skeleton`
-with ``skeleton="rules"``, the prior) is changed -- femur, tibia (with the fibula), humerus
-and forearm (ulna and radius) scaled along their joint axes about the proximal joint (the
-joints below follow), the shoulder blades (with the arms) moved sideways for the bi-acromial
-breadth, the pelvis widened for the bicristal breadth (:func:`apply_vector`, through
-:func:`engine.skeleton.shape.stretch_skeleton`; ``v = 0`` is the rule skeleton). The learned
-model stores a PCA basis of the training subjects' vectors (OSSO's skeleton PCA).
+**Skeleton shape vector** (:data:`VECTOR`, 10 components) -- how the rule-based skeleton
+(:func:`engine.skeleton.placement.place_skeleton` with ``skeleton="rules"``, the prior) is
+changed (:func:`apply_vector`, through :func:`engine.skeleton.shape.stretch_skeleton`;
+``v = 0`` is the rule skeleton):
+
+* ``log_femur`` ... ``log_bicristal`` (dimensionless): per ANSUR bony quantity
+  (:data:`~engine.skeleton.shape.QUANTITIES`) the log of the factor on the rule skeleton's
+  value -- femur, tibia (with the fibula), humerus and forearm (ulna and radius) scaled along
+  their joint axes about the proximal joint (the joints below follow), the shoulder blades
+  (with the arms) moved sideways for the bi-acromial breadth, the pelvis widened for the
+  bicristal breadth;
+* ``shift_ankle``, ``shift_knee``, ``shift_pelvis``, ``shift_acromion`` (in units of
+  :data:`SHIFT_UNIT_MM` = 100 mm, up): the vertical shifts of
+  :data:`~engine.skeleton.shape.SHIFTS` -- the tibia and everything above it over the feet,
+  the femur and above over the tibia, the iliac crests over the hip joints, the shoulder
+  girdle with the arms -- so that ANSUR's six bony heights (:data:`~engine.skeleton.shape.HEIGHTS`,
+  above the body's floor) can be matched too. The 100 mm unit makes a shift's effect on the
+  millimetres (100 mm per unit) comparable with a length factor's (~300-400 mm per unit).
+
+The 12 targets (:data:`TARGETS`: the six lengths and breadths, then the six heights) are
+consistent for 10 components because ANSUR's femur and tibia are differences of its heights
+(trochanterion - lateral femoral epicondyle, tibiale - lateral malleolus), as the skeleton's
+are. The learned model stores a PCA basis of the training subjects' vectors (OSSO's skeleton
+PCA).
 
 **Per-subject fit** (:func:`fit_vector`): the vector whose skeleton's bony measurements
-(:meth:`SubjectSkeleton.measurements_mm`) match given ones, by Gauss-Newton on
+(:func:`measurements`: :meth:`SubjectSkeleton.measurements_mm` and the heights above the
+floor ``SubjectSkeleton.floor_mm``) match given ones, by Gauss-Newton on
 ``[(m(v) - m*) / sigma; v / prior_sd]`` with a finite-difference Jacobian, to convergence.
 
 **Regressor** (:class:`LearnedSkeleton`): ridge regression, its strength chosen per vector
@@ -37,13 +54,21 @@ from numpy.typing import NDArray
 
 from ..errors import InputError, ModelError
 from ..paths import resources_dir
-from .shape import QUANTITIES, stretch_skeleton
+from .shape import HEIGHTS, QUANTITIES, SHIFTS, bony_heights_mm, measure_bony, stretch_skeleton
 
-#: components of the skeleton shape vector (log factors of :data:`QUANTITIES`)
-VECTOR = tuple(f"log_{q}" for q in QUANTITIES)
+#: components of the skeleton shape vector: log factors of :data:`QUANTITIES`, then the
+#: vertical shifts of :data:`SHIFTS` (units of :data:`SHIFT_UNIT_MM`)
+VECTOR = tuple(f"log_{q}" for q in QUANTITIES) + tuple(f"shift_{k}" for k in SHIFTS)
+#: the first components are log factors
+N_LOG = len(QUANTITIES)
+#: mm per unit of a shift component
+SHIFT_UNIT_MM = 100.0
+#: what the per-subject fit matches and the learned model is judged on (mm): the six lengths
+#: and breadths, then ANSUR's six bony heights above the floor
+TARGETS = tuple(QUANTITIES) + tuple(HEIGHTS)
 #: the shipped model
 MODEL_PATH = resources_dir() / "skeleton" / "learned_skeleton.npz"
-#: prior s.d. of each vector component in the per-subject fit (log units: +-25 %)
+#: prior s.d. of each vector component in the per-subject fit (log units: +-25 %; shifts: 25 mm)
 PRIOR_SD = 0.25
 #: measurement s.d. (mm) of the per-subject fit
 SIGMA_MM = 1.0
@@ -61,24 +86,43 @@ _WAIST_LEVELS = (0.1, 0.2, 0.3)
 FEATURES = (("stature",) + tuple(f"height_{n}" for n in _HEIGHTS) + tuple(f"breadth_{n}" for n in _BREADTHS)
             + ("upperarm_skin", "forearm_skin") + tuple(f"depth_{f:.2f}" for f in _DEPTH_LEVELS)
             + tuple(f"rules_{q}" for q in QUANTITIES)
-            + ("tape_chest",) + tuple(f"tape_waist_{f:.1f}" for f in _WAIST_LEVELS) + ("tape_buttock",))
+            + ("tape_chest",) + tuple(f"tape_waist_{f:.1f}" for f in _WAIST_LEVELS) + ("tape_buttock",)
+            + tuple(f"rules_{h}" for h in HEIGHTS) + ("foot_skin", "hand_skin", "tape_thigh", "tape_calf"))
 
 
-def measurements(skeleton: Any) -> NDArray[np.float64]:
-    """The skeleton's bony measurements (mm) in :data:`QUANTITIES` order."""
-    m = skeleton.measurements_mm()
-    return np.array([m[q] for q in QUANTITIES])
+def measurements(skeleton: Any, floor_mm: float | None = None) -> NDArray[np.float64]:
+    """The skeleton's bony measurements (mm) in :data:`TARGETS` order: the lengths and
+    breadths of :meth:`SubjectSkeleton.measurements_mm`, then the bony heights above
+    ``floor_mm`` (default ``skeleton.floor_mm``; NaN when neither is known)."""
+    p = skeleton.bony_points()
+    m = measure_bony(p)
+    floor = floor_mm if floor_mm is not None else getattr(skeleton, "floor_mm", None)
+    h = [np.nan] * len(HEIGHTS) if floor is None else list(bony_heights_mm(skeleton, float(floor), p).values())
+    return np.array([m[q] for q in QUANTITIES] + h)
 
 
 def apply_vector(skeleton: Any, v: Any, meshes: bool = True) -> Any:
     """The rule skeleton ``skeleton`` changed by the shape vector ``v`` (:data:`VECTOR`):
-    each measurement ``m_i`` is asked to become ``m_i exp(v_i)`` (``meshes=False``: bone
-    meshes left unchanged, for measuring)."""
+    each length or breadth ``m_i`` is asked to become ``m_i exp(v_i)``, and the shifts
+    move by ``SHIFT_UNIT_MM * v`` mm (``meshes=False``: bone meshes left unchanged, for
+    measuring)."""
     v = np.asarray(v, float).reshape(-1)
     if v.shape != (len(VECTOR),):
         raise InputError(f"a skeleton shape vector has {len(VECTOR)} components, not {v.size}")
-    m0 = measurements(skeleton)
-    return stretch_skeleton(skeleton, {q: float(m * np.expm1(x)) for q, m, x in zip(QUANTITIES, m0, v)}, meshes)
+    frames = _rest_frames(skeleton)
+    m0 = measure_bony(frames[2])
+    return stretch_skeleton(skeleton, {q: float(m0[q] * np.expm1(x)) for q, x in zip(QUANTITIES, v[:N_LOG])}, meshes,
+                            {k: float(SHIFT_UNIT_MM * x) for k, x in zip(SHIFTS, v[N_LOG:])}, frames)
+
+
+def _rest_frames(skeleton: Any) -> tuple:
+    """``skeleton.rest_frames()``, kept on the skeleton for as long as its tree, rest pose and
+    bony points are the same objects and values (a fit stretches one skeleton many times)."""
+    key = (id(skeleton.tree), id(skeleton.bony), skeleton.q_rest.tobytes())
+    hit = skeleton.__dict__.get("_rest_frames_cache")
+    if hit is None or hit[0] != key:
+        hit = skeleton.__dict__["_rest_frames_cache"] = (key, skeleton.rest_frames())
+    return hit[1]
 
 
 @dataclass
@@ -95,30 +139,39 @@ class VectorFit:
 
 def fit_vector(skeleton: Any, target_mm: Any, prior_sd: float = PRIOR_SD, sigma_mm: float = SIGMA_MM,
                tol: float = 1e-5, max_iterations: int = 30, step: float = 1e-4) -> VectorFit:
-    """The shape vector whose skeleton (:func:`apply_vector` of the rule skeleton) has the
-    bony measurements ``target_mm`` (:data:`QUANTITIES` order, mm): Gauss-Newton on
-    ``[(m(v) - target) / sigma_mm; v / prior_sd]``, the Jacobian started at ``diag(m(0))`` (each
-    measurement scaled by its own factor) and updated by Broyden's rank-one formula while the
-    energy falls (one evaluation per iteration), retaken by forward differences (step ``step``)
-    when it does not; stops when the step's largest
-    component is below ``tol`` (log units; 1e-5 is 0.004 mm on a 400 mm bone)."""
-    t = np.asarray(target_mm, float)
+    """The shape vector whose skeleton (:func:`apply_vector` of the rule skeleton, its floor
+    ``skeleton.floor_mm`` set) has the bony measurements ``target_mm`` (:data:`TARGETS` order,
+    mm; NaN targets are left out): Gauss-Newton on ``[(m(v) - target) / sigma_mm; v / prior_sd]``,
+    the Jacobian started at its model (each length scaled by its own factor, each height moved
+    by the shifts and lengths below it: :func:`_model_jacobian`) and updated by Broyden's
+    rank-one formula while the energy falls (one evaluation per iteration), retaken by forward
+    differences (step ``step``) when it does not; stops when the step's largest component is
+    below ``tol`` (1e-5 is 0.004 mm on a 400 mm bone, 0.001 mm of a shift)."""
+    t_all = np.asarray(target_mm, float)
+    if t_all.shape != (len(TARGETS),):
+        raise InputError(f"a skeleton fit takes {len(TARGETS)} target measurements ({', '.join(TARGETS)}), "
+                         f"not {t_all.size}")
+    ok = np.isfinite(t_all)
+    t = t_all[ok]
     n = len(VECTOR)
     v = np.zeros(n)
-    m = measurements(skeleton)
+    m_full = measurements(skeleton)
+    if not np.isfinite(m_full[ok]).all():
+        raise InputError("the skeleton's floor is not known (SubjectSkeleton.floor_mm): its bony heights "
+                         "cannot be fitted")
+
+    def meas(sk: Any) -> NDArray:  # the fitted targets only
+        return measurements(sk)[ok]
+
+    m = m_full[ok]
 
     def energy(vv: NDArray, mm: NDArray) -> float:
         return float(((mm - t) ** 2).sum() / sigma_mm ** 2 + (vv ** 2).sum() / prior_sd ** 2)
 
     def jacobian(vv: NDArray, mm: NDArray) -> NDArray:
-        jac = np.empty((n, n))
-        for j in range(n):
-            e = vv.copy()
-            e[j] += step
-            jac[:, j] = (measurements(apply_vector(skeleton, e, False)) - mm) / step
-        return jac
+        return vector_jacobian(skeleton, vv, step)[ok]
 
-    jac = np.diag(m)  # each measurement scales with its own factor: m_i exp(v_i)
+    jac = _model_jacobian(m_full)[ok]
     e0 = energy(v, m)
     converged = False
     it = 0
@@ -127,7 +180,7 @@ def fit_vector(skeleton: Any, target_mm: Any, prior_sd: float = PRIOR_SD, sigma_
         g = jac.T @ (m - t) / sigma_mm ** 2 + v / prior_sd ** 2
         dv = -np.linalg.solve(a, g)
         v1 = v + dv
-        m1 = measurements(apply_vector(skeleton, v1, False))
+        m1 = meas(apply_vector(skeleton, v1, False))
         e1 = energy(v1, m1)
         if e1 > e0 + 1e-12 * max(e0, 1.0):  # the Jacobian misleads: retake it here
             jac = jacobian(v, m)
@@ -137,12 +190,56 @@ def fit_vector(skeleton: Any, target_mm: Any, prior_sd: float = PRIOR_SD, sigma_
         if np.abs(dv).max() < tol:
             converged = True
             break
-    return VectorFit(v, m, m - t, it, converged)
+    m_out = np.full(len(TARGETS), np.nan)
+    m_out[ok] = m
+    return VectorFit(v, m_out, m_out - t_all, it, converged)
+
+
+
+def vector_jacobian(skeleton: Any, v: Any, step: float = 1e-4) -> NDArray[np.float64]:
+    """``d measurements / d v`` (:data:`TARGETS` x :data:`VECTOR`, mm per unit) of the rule
+    skeleton ``skeleton`` at the vector ``v``, by forward differences (step ``step``)."""
+    v = np.asarray(v, float)
+    m = measurements(apply_vector(skeleton, v, False))
+    jac = np.empty((len(TARGETS), len(VECTOR)))
+    for j in range(len(VECTOR)):
+        e = v.copy()
+        e[j] += step
+        jac[:, j] = (measurements(apply_vector(skeleton, e, False)) - m) / step
+    return jac
+
+
+def _model_jacobian(m0: NDArray) -> NDArray[np.float64]:
+    """The model of ``d measurements / d v`` (:data:`TARGETS` x :data:`VECTOR`, mm per unit)
+    at ``v = 0`` of a skeleton measuring ``m0``: each length scales with its own factor; the
+    lateral malleolus height moves with the ankle shift, the tibiale with it and the tibia,
+    the epicondyle with those and the knee shift, the trochanterion with those and the femur,
+    the iliocristale with those and the pelvis shift, the acromion with its own shift."""
+    j = np.zeros((len(TARGETS), len(VECTOR)))
+    j[:N_LOG, :N_LOG] = np.diag(m0[:N_LOG])
+    col = {k: N_LOG + i for i, k in enumerate(SHIFTS)}
+    row = {k: N_LOG + i for i, k in enumerate(HEIGHTS)}
+    u, q = SHIFT_UNIT_MM, {k: i for i, k in enumerate(QUANTITIES)}
+    below = [("lateralmalleolusheight", [col["ankle"]], []),
+             ("tibialheight", [col["ankle"]], ["tibia"]),
+             ("lateralfemoralepicondyleheight", [col["ankle"], col["knee"]], ["tibia"]),
+             ("trochanterionheight", [col["ankle"], col["knee"]], ["tibia", "femur"]),
+             ("iliocristaleheight", [col["ankle"], col["knee"], col["pelvis"]], ["tibia", "femur"]),
+             ("acromialheight", [col["acromion"]], [])]
+    for name, shifts, lengths in below:
+        j[row[name], shifts] = u
+        for ln in lengths:
+            j[row[name], q[ln]] = m0[q[ln]]
+    return j
 
 
 def body_features(vertices_mm: Any, landmarks_mm: Mapping[str, Any], rules: Any) -> NDArray[np.float64]:
     """Body features (:data:`FEATURES`, mm) of a rest surface (world LPS mm, +z up), its
-    skin landmarks ``{name: (3,) mm}`` and the rule skeleton placed in it."""
+    skin landmarks ``{name: (3,) mm}`` and the rule skeleton placed in it: stature, skin
+    landmark heights above the floor (the lowest vertex), the rules' skeletal breadths, skin
+    arm lengths, trunk depths, the rule skeleton's bony measurements (lengths, breadths and
+    heights above the floor), torso tapes (:func:`torso_tapes`), skin foot (heel -> toe) and
+    hand (radial styloid -> third knuckle) lengths."""
     v = np.asarray(vertices_mm, float)
     floor = float(v[:, 2].min())
     stature = float(v[:, 2].max() - floor)
@@ -155,9 +252,30 @@ def body_features(vertices_mm: Any, landmarks_mm: Mapping[str, Any], rules: Any)
         z = floor + f * stature
         band = v[np.abs(v[:, 2] - z) < 10.0]
         out.append(float(np.ptp(band[:, 1])) if len(band) else 0.0)
-    out += measurements(rules).tolist()
+    m_rules = measurements(rules, floor)
+    out += m_rules[:N_LOG].tolist()
     out += torso_tapes(v, lm)
+    out += m_rules[N_LOG:].tolist()
+    out += [float(np.linalg.norm(lm["heel.R"] - lm["toe.R"])), float(np.linalg.norm(lm["radial_styloid.R"] - lm["MCP3.R"]))]
+    out += leg_tapes(v, lm)
     return np.array(out)
+
+
+def leg_tapes(vertices_mm: NDArray, lm: Mapping[str, NDArray]) -> list[float]:
+    """Right thigh and calf tapes (mm; :func:`engine.body.measure.band_tape`, the other leg
+    kept out by a left-right limit at the body's mid-plane): the thigh 30 % of the way from the
+    skin trochanter down to the lateral femoral epicondyle, the calf 30 % of the way from the
+    epicondyle down to the lateral malleolus; each about the midpoint of the lateral and medial
+    landmarks below it (the knee's, the ankle's)."""
+    from ..body.measure import band_tape
+
+    mid_x = 0.5 * float(lm["ASIS.R"][0] + lm["ASIS.L"][0])
+    knee = 0.5 * (lm["femoral_epicondyle_lat.R"] + lm["femoral_epicondyle_med.R"])
+    ankle = 0.5 * (lm["malleolus_lat.R"] + lm["malleolus_med.R"])
+    tr, ep, ma = (float(lm[k][2]) for k in ("trochanter.R", "femoral_epicondyle_lat.R", "malleolus_lat.R"))
+    thigh = band_tape(vertices_mm, tr - 0.3 * (tr - ep), knee, abs(float(knee[0]) - mid_x))
+    calf = band_tape(vertices_mm, ep - 0.3 * (ep - ma), ankle, abs(float(ankle[0]) - mid_x))
+    return [thigh, calf]
 
 
 def torso_tapes(vertices_mm: NDArray, lm: Mapping[str, NDArray]) -> list[float]:
@@ -185,11 +303,13 @@ def torso_tapes(vertices_mm: NDArray, lm: Mapping[str, NDArray]) -> list[float]:
 class LearnedSkeleton:
     """The regressor body features -> skeleton shape vector (see the module docstring).
 
-    ``x_mean``, ``x_sd`` standardise :data:`FEATURES`; ``coef`` (F, 6), ``intercept`` (6,)
-    predict the vector (one ridge per component, strength ``alpha[j]``); the prediction's
-    coordinates ``z = (v - v_mean) @ basis.T`` in the training vectors' PCA basis (``basis``
-    (K, 6), rows orthonormal) are clipped to :data:`CLIP_SD` times their training s.d.
-    ``z_sd``, so that a body far from the training range gets a plausible skeleton."""
+    ``x_mean``, ``x_sd`` standardise :data:`FEATURES`; ``coef`` (F, D), ``intercept`` (D,)
+    predict the vector (D = 10 components of :data:`VECTOR`; one ridge per component,
+    strength ``alpha[j]``); the prediction's coordinates ``z = (v - v_mean) @ basis.T`` in the
+    training vectors' PCA basis (``basis`` (K, D), rows orthonormal) are clipped to
+    :data:`CLIP_SD` times their training s.d. ``z_sd``, so that a body far from the training
+    range gets a plausible skeleton. A model saved for the earlier six-component vector (the
+    log factors only) loads with zero shifts."""
 
     x_mean: NDArray[np.float64]
     x_sd: NDArray[np.float64]
@@ -202,7 +322,7 @@ class LearnedSkeleton:
     features: tuple[str, ...] = FEATURES
 
     def predict(self, x: Any) -> NDArray[np.float64]:
-        """Shape vectors ``(N, 6)`` (or ``(6,)``) of feature rows ``(N, F)`` (or ``(F,)``): the
+        """Shape vectors ``(N, D)`` (or ``(D,)``) of feature rows ``(N, F)`` (or ``(F,)``): the
         model's ``features``, or all of :data:`FEATURES` (those the model uses are taken)."""
         xa = np.asarray(x, float)
         one = xa.ndim == 1
@@ -236,11 +356,19 @@ class LearnedSkeleton:
                              "'intus train skeleton', or place the skeleton with skeleton='rules'")
         with np.load(p, allow_pickle=False) as z:
             feats = tuple(str(f) for f in z["features"])
-            if not set(feats) <= set(FEATURES) or tuple(str(f) for f in z["vector"]) != VECTOR:
+            vec = tuple(str(f) for f in z["vector"])
+            if not set(feats) <= set(FEATURES) or vec != VECTOR[:len(vec)] or len(vec) < N_LOG:
                 raise ModelError(f"{p} was trained for other features or another skeleton vector: "
                                  "regenerate it with 'intus train skeleton'")
-            return cls(z["x_mean"], z["x_sd"], z["coef"], z["intercept"], z["v_mean"], z["basis"], z["z_sd"],
-                       np.asarray(z["alpha"], float), feats)
+            pad = len(VECTOR) - len(vec)  # an older, shorter vector: the components it lacks stay 0
+
+            def cols(a: NDArray) -> NDArray:
+                a = np.asarray(a, float)
+                return np.concatenate([a, np.zeros(a.shape[:-1] + (pad,))], -1) if pad else a
+
+            alpha = np.asarray(z["alpha"], float)
+            return cls(z["x_mean"], z["x_sd"], cols(z["coef"]), cols(z["intercept"]), cols(z["v_mean"]),
+                       cols(z["basis"]), z["z_sd"], np.r_[alpha, np.ones(pad)] if pad else alpha, feats)
 
 
 @lru_cache(maxsize=4)
@@ -252,8 +380,13 @@ def learned_model(path: str | None = None) -> LearnedSkeleton:
 def learned_skeleton(rules: Any, vertices_mm: Any, landmarks_mm: Mapping[str, Any],
                      model: LearnedSkeleton | None = None) -> Any:
     """The learned skeleton of a body: the rule skeleton ``rules`` changed by the predicted
-    shape vector (``skeleton.placement = "learned"``, ``skeleton.shape_vector`` set)."""
+    shape vector (``skeleton.placement = "learned"``, ``skeleton.shape_vector`` set; the
+    floor, where ``rules`` lacks it, is the body's lowest vertex)."""
     mdl = model or learned_model()
+    if getattr(rules, "floor_mm", None) is None:
+        from dataclasses import replace
+
+        rules = replace(rules, floor_mm=float(np.asarray(vertices_mm, float)[:, 2].min()))
     v = mdl.predict(body_features(vertices_mm, landmarks_mm, rules))
     sk = apply_vector(rules, v)
     sk.placement = "learned"
@@ -290,16 +423,27 @@ def _folds(n: int, k: int, seed: int) -> NDArray[np.int64]:
     return np.random.default_rng(seed).permutation(np.arange(n) % k)
 
 
-def cross_validate(x: NDArray, v: NDArray, rules: Sequence[Any], truth: NDArray, alphas: Sequence[float],
+def linearised(m_fit: NDArray, jac: NDArray, v: NDArray, vp: NDArray) -> NDArray[np.float64]:
+    """Measurements (N, :data:`TARGETS`) of skeletons changed by vectors ``vp`` (N, D), linearised
+    about each subject's fitted vector ``v`` (N, D) with its measurements ``m_fit`` and Jacobian
+    ``jac`` (N, T, D; :func:`vector_jacobian`): ``m_fit + jac (vp - v)`` -- first-order exact;
+    for a 10 % length change the second-order term is ~0.1 mm on a 400 mm bone (the shifts are
+    linear)."""
+    return m_fit + np.einsum("ntd,nd->nt", jac, vp - v)
+
+
+def cross_validate(x: NDArray, v: NDArray, m_fit: NDArray, jac: NDArray, truth: NDArray, alphas: Sequence[float],
                    folds: int, seed: int) -> dict[str, Any]:
     """K-fold cross-validation of the whole learner (standardisation, PCA, ridge) for each
-    ridge strength; each vector component takes the strength with the least error of its
-    quantity, measured on the linearised skeleton (``m_rules exp(v)``); the chosen learner's
-    error is then that of the real skeletons (:func:`apply_vector` of each held-out subject's
-    rule skeleton) against ``truth`` (mm). Returns ``alpha`` (6,), the per-quantity ``mae``
-    and ``bias`` (mm), ``mae_by_alpha`` and the cross-validated ``predicted_mm``."""
+    ridge strength. Errors are those of the held-out subjects' skeletons changed by the
+    predicted vectors, :func:`linearised` about their fitted vectors (``m_fit``, ``jac``),
+    against ``truth`` (N, :data:`TARGETS`, mm). Each vector component takes the strength with
+    the least summed MAE over the targets when only that component is predicted (the others
+    at their fitted values), then, by two sweeps of coordinate descent, the least summed MAE
+    of all components predicted together; the chosen learner is then cross-validated once more. Returns
+    ``alpha`` (D,), the per-target ``mae`` and ``bias`` (mm), ``mae_by_alpha`` (per
+    component) and the cross-validated ``predicted_mm``."""
     fold = _folds(len(x), folds, seed)
-    m_rules = np.array([measurements(r) for r in rules])
     preds, errs = [], []
     for a in alphas:
         vp = np.empty_like(v)
@@ -307,15 +451,24 @@ def cross_validate(x: NDArray, v: NDArray, rules: Sequence[Any], truth: NDArray,
             tr, te = fold != f, fold == f
             vp[te] = _fit(x[tr], v[tr], a).predict(x[te])
         preds.append(vp)
-        errs.append(np.abs(m_rules * np.exp(vp) - truth).mean(0))
-    errs_a = np.array(errs)
-    best = errs_a.argmin(0)  # per quantity
+        one = m_fit[:, :, None] + jac * (vp - v)[:, None, :] - truth[:, :, None]  # (N, T, D)
+        errs.append(np.abs(one).mean(0).sum(0))
+    best = np.array(errs).argmin(0)  # per component, the others at their fitted values
+
+    def total(choice: NDArray) -> float:
+        vp = np.stack([preds[c][:, j] for j, c in enumerate(choice)], 1)
+        return float(np.abs(linearised(m_fit, jac, v, vp) - truth).mean(0).sum())
+
+    for _ in range(2):  # coordinate descent on the summed MAE: the components' errors interact in the heights
+        for j in range(v.shape[1]):
+            trial = [total(np.r_[best[:j], i, best[j + 1:]]) for i in range(len(alphas))]
+            best[j] = int(np.argmin(trial))
     alpha = np.array([alphas[i] for i in best], float)
     vp = np.empty_like(v)
     for f in range(folds):
         tr, te = fold != f, fold == f
         vp[te] = _fit(x[tr], v[tr], alpha).predict(x[te])
-    m_cv = np.array([measurements(apply_vector(r, p, False)) for r, p in zip(rules, vp)])
+    m_cv = linearised(m_fit, jac, v, vp)
     return {"alpha": alpha, "mae": np.abs(m_cv - truth).mean(0), "bias": (m_cv - truth).mean(0),
             "mae_by_alpha": {float(a): e.tolist() for a, e in zip(alphas, errs)}, "predicted_mm": m_cv}
 

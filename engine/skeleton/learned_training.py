@@ -18,15 +18,17 @@ import numpy as np
 from numpy.typing import NDArray
 
 from ..errors import InputError
-from .learned import (FEATURES, MODEL_PATH, VECTOR, _fit, _folds, body_features, cross_validate, fit_vector, learned_model,
-                      measurements, pca)
-from .shape import QUANTITIES
+from .learned import (FEATURES, MODEL_PATH, TARGETS, VECTOR, _fit, _folds, body_features, cross_validate, fit_vector,
+                      learned_model, measurements, pca, vector_jacobian)
 
 
 @dataclass
 class TrainingSet:
     """Per training subject: ``ids``, ``sex``, features ``x`` (N, F), fitted vectors ``v``
-    (N, 6), ANSUR truth and outside inputs (mm / kg), the rule skeletons, fit residuals."""
+    (N, D), ANSUR truth ``truth`` (N, :data:`TARGETS`, mm) and outside inputs (mm / kg); the
+    rule skeleton's measurements ``m_rules`` (N, T), the fitted skeleton's ``m_fit`` (N, T) and
+    its Jacobian ``jac`` (N, T, D; :func:`engine.skeleton.learned.vector_jacobian` at ``v``:
+    what the cross-validation needs of the skeletons), the vector fit's residuals (mm)."""
 
     ids: NDArray[np.int64]
     sex: NDArray
@@ -34,51 +36,114 @@ class TrainingSet:
     v: NDArray[np.float64]
     truth: NDArray[np.float64]
     inputs: NDArray[np.float64]
-    rules: list
+    m_rules: NDArray[np.float64]
+    m_fit: NDArray[np.float64]
+    jac: NDArray[np.float64]
     fit_residual_mm: NDArray[np.float64]
     #: the body fit's residuals (:data:`engine.skeleton.ansur.INPUTS`, mm; kg)
-    body_residual: NDArray[np.float64] | None = None
+    body_residual: NDArray[np.float64]
 
+    #: the array fields, in order (all of them: a training set is plain arrays)
+    FIELDS = ("ids", "sex", "x", "v", "truth", "inputs", "m_rules", "m_fit", "jac", "fit_residual_mm", "body_residual")
 
-def _light(sk: Any) -> Any:
-    """A rule skeleton without bone meshes or caches (what training needs of it: measuring
-    and stretching; ~0.2 MB pickled instead of ~2.4 MB)."""
-    from dataclasses import replace
+    def to_bytes(self) -> bytes:
+        """NPZ bytes (no pickled objects: :meth:`from_bytes` reads them with ``allow_pickle=False``)."""
+        import io
 
-    light = replace(sk, model=replace(sk.model, meshes=[], _cache={}))
-    light.__dict__.pop("_compiled", None)
-    return light
+        buf = io.BytesIO()
+        np.savez(buf, **{f: getattr(self, f) for f in self.FIELDS if f != "sex"}, sex=np.asarray(self.sex).astype(str))
+        return buf.getvalue()
+
+    @classmethod
+    def from_bytes(cls, blob: bytes) -> "TrainingSet":
+        import io
+
+        with np.load(io.BytesIO(blob), allow_pickle=False) as z:
+            return cls(*(z[f] for f in cls.FIELDS))
+
+    @classmethod
+    def concatenate(cls, parts: Sequence["TrainingSet"]) -> "TrainingSet":
+        return cls(*(np.concatenate([getattr(p, f) for p in parts]) for f in cls.FIELDS))
 
 
 def _training_chunk(job: tuple) -> bytes:
     """One worker's share of :func:`training_set` (a process of its own: Anny built there),
-    pickled here: plain pickling copies the skeletons' tensors, where multiprocessing's own
-    would pass each through a file descriptor (thousands: "too many open files")."""
-    import pickle
-
+    returned as plain arrays (:meth:`TrainingSet.to_bytes`: NPZ, nothing pickled)."""
     from ..body.model import cpu_fit_mode
 
-    rows, samples, degree, seed, cache, threads = job
+    rows, samples, degree, seed, cache, threads, body_cache, bodies_only = job
     with cpu_fit_mode(threads):
-        ts = training_set(rows, samples, degree, seed, cache=cache)
-    ts.rules = [_light(r) for r in ts.rules]
-    return pickle.dumps(ts, protocol=pickle.HIGHEST_PROTOCOL)
+        ts = training_set(rows, samples, degree, seed, cache=cache, body_cache=body_cache, bodies_only=bodies_only)
+    return ts.to_bytes()
+
+
+#: what a cached body fit depends on besides the subject (see :func:`training_set`)
+def _body_key(samples: int, degree: int, seed: int) -> str:
+    from .ansur import AGE_YEARS, FREE, LOCAL, TOLERANCE
+
+    return repr((FREE, LOCAL, TOLERANCE, AGE_YEARS, samples, degree, seed))
+
+
+def body_cache_dir(cache: Path, samples: int, degree: int, seed: int) -> Path:
+    """Where the training subjects' body fits are cached (one NPZ per subject id)."""
+    return Path(cache) / f"train_bodies_n{samples}_d{degree}_s{seed}"
+
+
+def _cached_body(model: Any, f: Path, key: str, sex: str) -> Any:
+    """The body fit saved in ``f`` (None when absent or of other settings), its surface rebuilt
+    by one Anny evaluation."""
+    import torch
+
+    from .ansur import BodyFit
+
+    if not f.is_file():
+        return None
+    try:
+        with np.load(f, allow_pickle=False) as z:
+            if str(z["key"]) != key:
+                return None
+            b = BodyFit(z["x"], z["local"], {}, z["start_residual"], z["residual"], None, None, int(z["evaluations"]),
+                        bool(z["converged"]))
+    except (OSError, ValueError, KeyError):
+        return None
+    with torch.no_grad():
+        o = model(model.shape_from_dict(b.phenotype(sex)), model.zero_pose())
+    b.vertices, b.joints = o.vertices[0].double().numpy(), o.joints[0].double().numpy()
+    return b
+
+
+def _save_body(f: Path, key: str, b: Any) -> None:
+    import io
+
+    from ..atomic import write_bytes_atomic
+
+    buf = io.BytesIO()
+    np.savez(buf, key=np.array(key), x=b.x, local=b.local, start_residual=b.start_residual, residual=b.residual,
+             evaluations=np.array(b.evaluations), converged=np.array(b.converged))
+    f.parent.mkdir(parents=True, exist_ok=True)
+    write_bytes_atomic(f, buf.getvalue())
 
 
 def training_set(rows: Sequence[dict], samples: int = 256, degree: int = 3, seed: int = 0,
                  progress: Any = None, cancel: Any = None, model: Any = None,
-                 cache: Path | None = None, workers: int = 1, threads: int = 1) -> TrainingSet:
+                 cache: Path | None = None, workers: int = 1, threads: int = 1,
+                 body_cache: Path | None = None, bodies_only: bool = False) -> TrainingSet:
     """Pairs (body, skeleton) for ANSUR subjects ``rows``: each body fitted to the outside
     measurements (:func:`engine.skeleton.ansur.fit_body`: surrogate start, then exact steps on
     the real body with Anny's girth changes), the rule skeleton placed in it, its features
-    and the shape vector fitted to the subject's bony measurements (:func:`fit_vector`).
+    and the shape vector fitted to the subject's bony measurements and heights
+    (:func:`fit_vector`), with the Jacobian there (:func:`vector_jacobian`).
 
+    ``body_cache`` (a folder; only meaningful with the default ``model``): each subject's body
+    fit (phenotype and local changes) is saved there by subject id and reused, so a retrain
+    after a change of the skeleton vector or features costs one Anny evaluation per subject.
     ``workers > 1`` (only with the default ``model``) splits the subjects into that many
     contiguous chunks run in their own processes (``threads`` torch threads each); the result
     is the same as with one (each subject's fit depends on that subject only), but progress
-    is reported per chunk and cancelling waits for the running chunks."""
+    is reported per chunk and cancelling waits for the running chunks. ``bodies_only`` (with a
+    ``body_cache``) only fits and caches the bodies: the pairs it returns have ids only."""
     from ..jobs import no_progress
-    from .ansur import INPUTS, ansur_inputs, ansur_truth, fit_body, fit_model, surrogate
+    from .ansur import INPUTS, ansur_inputs, ansur_targets, fit_body, fit_model, surrogate
     from .landmarks import anny_landmarks
     from .placement import generic_skeleton, place_skeleton
 
@@ -95,59 +160,67 @@ def training_set(rows: Sequence[dict], samples: int = 256, degree: int = 3, seed
             cancel.raise_if_cancelled()
     if workers > 1 and model is None and len(rows) >= 2 * workers:
         import multiprocessing as mp
-        import pickle
         from concurrent.futures import ProcessPoolExecutor
 
         bounds = np.linspace(0, len(rows), workers + 1).round().astype(int)
-        jobs = [(list(rows[a:b]), samples, degree, seed, cache, threads) for a, b in zip(bounds[:-1], bounds[1:])]
+        jobs = [(list(rows[a:b]), samples, degree, seed, cache, threads, body_cache, bodies_only)
+                for a, b in zip(bounds[:-1], bounds[1:])]
         parts = []
         with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as ex:
             for k, blob in enumerate(ex.map(_training_chunk, jobs)):
-                part = pickle.loads(blob)  # our own worker's result, not a user's file
+                part = TrainingSet.from_bytes(blob)
                 parts.append(part)
                 prog(0.3 + 0.65 * (k + 1) / workers, f"chunk {k + 1}/{workers} ({len(part.ids)} subjects)")
                 if cancel is not None:
                     cancel.raise_if_cancelled()
-        return TrainingSet(*(np.concatenate([getattr(p, f) for p in parts]) for f in ("ids", "sex", "x", "v", "truth",
-                                                                                     "inputs")),
-                           [r for p in parts for r in p.rules], np.concatenate([p.fit_residual_mm for p in parts]),
-                           np.concatenate([p.body_residual for p in parts]))
-    xs, vs, truth, inputs, rules, res, ids, sex, body_res = [], [], [], [], [], [], [], [], []
+        return TrainingSet.concatenate(parts)
+    key = _body_key(samples, degree, seed)
+    cols: dict[str, list] = {f: [] for f in TrainingSet.FIELDS}
     t0 = time.perf_counter()
     for i, r in enumerate(rows):
         if cancel is not None:
             cancel.raise_if_cancelled()
         target = ansur_inputs(r)
-        body = fit_body(mdl, surs[r["sex"]], r["sex"], target)
+        f_body = None if body_cache is None else Path(body_cache) / f"{int(r['id'])}_{r['sex']}.npz"
+        body = None if f_body is None else _cached_body(mdl, f_body, key, r["sex"])
+        if body is None:
+            body = fit_body(mdl, surs[r["sex"]], r["sex"], target)
+            if f_body is not None:
+                _save_body(f_body, key, body)
+        if bodies_only:
+            cols["ids"].append(r["id"])
+            cols["sex"].append(r["sex"])
+            continue
         verts = body.vertices
         sk = place_skeleton(verts, lms, g, skeleton="rules")
-        t = np.array([ansur_truth(r)[q] for q in QUANTITIES])
+        t = ansur_targets(r)
         fit = fit_vector(sk, t)
-        xs.append(body_features(verts, lms.as_dict(verts), sk))
-        vs.append(fit.v)
-        truth.append(t)
-        inputs.append([target[k] for k in INPUTS])
-        rules.append(sk)
-        res.append(fit.residual_mm)
-        body_res.append(body.residual)
-        ids.append(r["id"])
-        sex.append(r["sex"])
+        for name, val in (("ids", r["id"]), ("sex", r["sex"]), ("x", body_features(verts, lms.as_dict(verts), sk)),
+                          ("v", fit.v), ("truth", t), ("inputs", [target[k] for k in INPUTS]),
+                          ("m_rules", measurements(sk)), ("m_fit", fit.measurements_mm),
+                          ("jac", vector_jacobian(sk, fit.v)), ("fit_residual_mm", fit.residual_mm),
+                          ("body_residual", body.residual)):
+            cols[name].append(val)
         prog(0.3 + 0.65 * (i + 1) / len(rows), f"subject {i + 1}/{len(rows)} ({time.perf_counter() - t0:.0f} s)")
-    return TrainingSet(np.array(ids), np.array(sex), np.array(xs), np.array(vs), np.array(truth),
-                       np.array(inputs), rules, np.array(res), np.array(body_res))
+    n_t, n_v = len(TARGETS), len(VECTOR)
+    empty = {"x": (0, len(FEATURES)), "v": (0, n_v), "truth": (0, n_t), "inputs": (0, len(INPUTS)),
+             "m_rules": (0, n_t), "m_fit": (0, n_t), "jac": (0, n_t, n_v), "fit_residual_mm": (0, n_t),
+             "body_residual": (0, len(INPUTS))}
+    return TrainingSet(*(np.array(cols[f]) if (cols[f] and len(cols[f]) == len(cols["ids"])) or f not in empty else np.zeros(empty[f])
+                         for f in TrainingSet.FIELDS))
 
 
 def save_training_set(ts: TrainingSet, path: Path) -> None:
-    """The training pairs as NPZ (no pickles; rule skeletons as their measurements
-    ``m_rules``), for benchmarks that fit other regressors on the same bodies."""
+    """The training pairs as NPZ (no pickles; the skeletons as their measurements ``m_rules``,
+    ``m_fit`` and Jacobians ``jac``), for benchmarks that fit other regressors on the same bodies."""
     import io
 
     from ..atomic import write_bytes_atomic
 
     buf = io.BytesIO()
     np.savez(buf, ids=ts.ids, sex=ts.sex.astype(str), x=ts.x, v=ts.v, truth=ts.truth, inputs=ts.inputs,
-             m_rules=np.array([measurements(r) for r in ts.rules]), features=np.array(FEATURES),
-             body_residual=ts.body_residual if ts.body_residual is not None else np.zeros((0,)))
+             m_rules=ts.m_rules, m_fit=ts.m_fit, jac=ts.jac, features=np.array(FEATURES),
+             targets=np.array(TARGETS), vector=np.array(VECTOR), body_residual=ts.body_residual)
     path.parent.mkdir(parents=True, exist_ok=True)
     write_bytes_atomic(path, buf.getvalue())
 
@@ -167,16 +240,27 @@ def linear_baseline_cv(ts: TrainingSet, folds: int, seed: int) -> NDArray[np.flo
     return np.abs(pred - ts.truth).mean(0)
 
 
-def train_skeleton(out: str | Path | None = None, data: str | Path | None = None, subjects: int | None = 1000,
+def train_skeleton(out: str | Path | None = None, data: str | Path | None = None, subjects: int | None = None,
                    seed: int = 0, threads: int = 1, samples: int = 256, degree: int = 3, folds: int = 5,
-                   progress: Any = None, cancel: Any = None, model: Any = None, workers: int = 1) -> dict[str, Any]:
+                   progress: Any = None, cancel: Any = None, model: Any = None, workers: int = 2,
+                   cached_only: bool = False, bodies_only: bool = False) -> dict[str, Any]:
     """Train the learned skeleton (see the module docstring) on the even-id half of ANSUR II
-    (``subjects`` of them drawn with ``seed``, sexes in proportion; None: all) and write
+    (``subjects`` of them drawn with ``seed``, sexes in proportion; None, the default: all
+    3,030) and write
     ``learned_skeleton.npz``, ``learned_skeleton.json`` (metrics) and ``MODEL_CARD.md`` to
     ``out`` (default ``resources/skeleton``). ``data``: a folder with ANSUR II's two CSV
     tables (default: nimblephysics'). Deterministic for given arguments and ``threads``
-    (torch intra-op threads), whatever ``workers`` (processes for the per-subject fits).
-    Returns the metrics."""
+    (torch intra-op threads), whatever ``workers`` (processes for the per-subject fits;
+    default 2). With the default body model each subject's body fit is cached
+    (:func:`body_cache_dir` under ``$INTUS_CACHE_DIR/ansur``): a first run on all subjects
+    (``intus train skeleton``) is estimated at ~15-20 min on 2 idle cores from per-subject
+    times (not measured end to end: on a machine loaded 7-9 the body fits ran at 27-47
+    subjects a minute), a retrain after a change of the vector or the features from the
+    cache took 7 min for 1,046 subjects under load ~5. The subjects are fitted in an order shuffled with ``seed``,
+    so that the body fits cached by a stopped run are a random sample of them;
+    ``cached_only`` trains on those only (the subjects whose body fit is cached);
+    ``bodies_only`` only fits and caches the bodies (nothing is trained or written; returns
+    ``{"bodies": n}``). Returns the metrics."""
     from ..body.model import cpu_fit_mode
     from ..jobs import no_progress
     from ..paths import cache_dir
@@ -190,30 +274,42 @@ def train_skeleton(out: str | Path | None = None, data: str | Path | None = None
     if subjects is not None and subjects < len(train):
         pick = np.sort(np.random.default_rng(seed).choice(len(train), size=int(subjects), replace=False))
         train = [train[i] for i in pick]
+    train = [train[i] for i in np.random.default_rng(seed + 1).permutation(len(train))]
+    cache = cache_dir() / "ansur"
+    bodies = body_cache_dir(cache, samples, degree, seed) if model is None else None
+    if cached_only:
+        have = {f.name for f in bodies.glob("*.npz")} if bodies is not None and bodies.is_dir() else set()
+        train = [r for r in train if f"{int(r['id'])}_{r['sex']}.npz" in have]
     if len(train) < 2 * folds:
         raise InputError(f"{len(train)} training subjects are too few for {folds}-fold cross-validation")
     with cpu_fit_mode(threads):
-        ts = training_set(train, samples, degree, seed, prog.sub(0.0, 0.9), cancel, model,
-                          cache_dir() / "ansur", int(workers), threads)
-    save_training_set(ts, cache_dir() / "ansur" / f"training_set_n{len(ts.ids)}_s{seed}.npz")
-    cv = cross_validate(ts.x, ts.v, ts.rules, ts.truth, ALPHAS, folds, seed)
+        ts = training_set(train, samples, degree, seed, prog.sub(0.0, 0.9), cancel, model, cache, int(workers),
+                          threads, bodies, bool(bodies_only) and bodies is not None)
+    if bodies_only:
+        prog(1.0, f"{len(ts.ids)} body fits cached in {bodies}")
+        return {"bodies": int(len(ts.ids)), "cache": str(bodies)}
+    save_training_set(ts, cache / f"training_set_n{len(ts.ids)}_s{seed}.npz")
+    cv = cross_validate(ts.x, ts.v, ts.m_fit, ts.jac, ts.truth, ALPHAS, folds, seed)
     final = _fit(ts.x, ts.v, cv["alpha"])
-    m_rules = np.array([measurements(r) for r in ts.rules])
+    m_rules = ts.m_rules
     _, _, ratio = pca(ts.v)
+    tq = list(TARGETS)
     metrics = {
         "date": time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime()),
         "data": "ANSUR II (nimblephysics' tables)" if data is None else str(data),
         "split": "training half: even subject ids; held out (never used here): odd ids",
         "subjects": int(len(ts.ids)), "men": int((ts.sex == "M").sum()), "women": int((ts.sex == "F").sum()),
-        "training_half": len(rows) - len(test), "seed": seed, "threads": threads, "surrogate_samples": samples,
-        "surrogate_degree": degree, "folds": folds, "alpha": dict(zip(QUANTITIES, map(float, cv["alpha"]))), "quantities": list(QUANTITIES),
+        "training_half": len(rows) - len(test), "cached_only": bool(cached_only), "seed": seed, "threads": threads, "surrogate_samples": samples,
+        "surrogate_degree": degree, "folds": folds, "alpha": dict(zip(VECTOR, map(float, cv["alpha"]))), "quantities": tq,
         "features": list(FEATURES), "vector": list(VECTOR), "pca_components": int(final.basis.shape[0]),
         "pca_explained": [float(r) for r in ratio],
-        "cv_mae_mm": dict(zip(QUANTITIES, map(float, cv["mae"]))),
-        "cv_bias_mm": dict(zip(QUANTITIES, map(float, cv["bias"]))),
-        "rules_mae_mm": dict(zip(QUANTITIES, map(float, np.abs(m_rules - ts.truth).mean(0)))),
-        "rules_bias_mm": dict(zip(QUANTITIES, map(float, (m_rules - ts.truth).mean(0)))),
-        "linear_regression_cv_mae_mm": dict(zip(QUANTITIES, map(float, linear_baseline_cv(ts, folds, seed)))),
+        "cv_mae_mm": dict(zip(tq, map(float, cv["mae"]))),
+        "cv_bias_mm": dict(zip(tq, map(float, cv["bias"]))),
+        "rules_mae_mm": dict(zip(tq, map(float, np.abs(m_rules - ts.truth).mean(0)))),
+        "rules_bias_mm": dict(zip(tq, map(float, (m_rules - ts.truth).mean(0)))),
+        "linear_regression_cv_mae_mm": dict(zip(tq, map(float, linear_baseline_cv(ts, folds, seed)))),
+        "cv_note": "learned CV errors: the held-out subjects' skeletons linearised about their fitted vectors "
+                   "(engine.skeleton.learned.linearised)",
         "vector_fit_max_residual_mm": float(np.abs(ts.fit_residual_mm).max()),
         "body_fit_mean_abs_residual": dict(zip(INPUTS, map(float, np.nanmean(np.abs(ts.body_residual), 0)))),
         "mae_by_alpha": cv["mae_by_alpha"], "seconds": round(time.perf_counter() - t0, 1),
@@ -237,22 +333,29 @@ def model_card(m: Mapping[str, Any]) -> str:
         "# Learned skeleton (Intus): model card", "",
         "**What**: a ridge regressor from the body's outside (features measured on the rest surface of the "
         "fitted body: stature, skin-landmark heights, lengths and breadths, trunk depths, torso tapes (chest, "
-        "waist, buttocks), and the rule-based "
-        "skeleton's own bony measurements) to a skeleton shape vector (log factors on the rule-based skeleton's "
-        "femur, tibia, humerus and forearm lengths, bi-acromial and bicristal breadths; PCA basis of the training "
-        "vectors). Code: `engine/skeleton/learned.py`; regenerate with `intus train skeleton`.", "",
+        "waist, buttocks), skin foot and hand lengths, and the rule-based "
+        "skeleton's own bony measurements and heights) to a skeleton shape vector (log factors on the rule-based "
+        "skeleton's femur, tibia, humerus and forearm lengths, bi-acromial and bicristal breadths, and four vertical "
+        "shifts in 100 mm units: the tibia and above over the feet, the femur and above over the tibia, the iliac "
+        "crests over the hips, the shoulder girdle; PCA basis of the training vectors), so that ANSUR's six bony "
+        "heights above the floor are predicted with the lengths. Code: `engine/skeleton/learned.py`; regenerate "
+        "with `intus train skeleton` (all training-half subjects, 2 worker processes; body fits cached).", "",
         f"**Data**: {m['data']}: US Army personnel, adults 17-58 years, both sexes. **Split**: {m['split']}. "
         f"Trained on {m['subjects']} of the {m['training_half']} training-half subjects ({m['men']} men, "
-        f"{m['women']} women; drawn with seed {m['seed']}; a subset to keep training within 30 min on 2 cores).", "",
+        f"{m['women']} women" + ("" if m["subjects"] >= m["training_half"] else
+                                 f"; those whose body fits were cached by a stopped run that fitted the training "
+                                 f"half in an order shuffled with seed {m['seed'] + 1}: a random sample"
+                                 if m.get("cached_only") else f"; drawn with seed {m['seed']}") + ").", "",
         "**Inputs at training**: each subject's Anny body fitted to stature, weight, chest, waist and buttock "
         f"circumference only (phenotype by least squares on a degree-{m['surrogate_degree']} polynomial surrogate "
         f"of Anny's measurements, {m['surrogate_samples']} Sobol samples per sex, then Gauss-Newton steps on the "
         "real Anny body with its bust, waist and hip changes; mean absolute residuals "
         + ", ".join(f"{k} {v:.1f}" for k, v in m.get("body_fit_mean_abs_residual", {}).items())
         + " mm (weight kg)); the target vector per subject is fitted (Gauss-Newton with a prior) so that the "
-        "skeleton's bony measurements equal ANSUR's palpated ones "
+        "skeleton's bony measurements and landmark heights equal ANSUR's palpated ones "
         f"(largest residual {m['vector_fit_max_residual_mm']:.2f} mm).", "",
-        f"**Metrics** ({m['folds']}-fold cross-validation on the training subjects, MAE mm; ridge strengths "
+        f"**Metrics** ({m['folds']}-fold cross-validation on the training subjects, MAE mm; the learned rows "
+        "measure the held-out folds' skeletons linearised about their fitted vectors; ridge strengths "
         + ", ".join(f"{k} {v:g}" for k, v in m["alpha"].items()) + "):", "",
         "| | " + " | ".join(q) + " |", "| --- |" + " --- |" * len(q),
         row("learned (CV)", m["cv_mae_mm"]), row("learned bias (CV)", m["cv_bias_mm"]),
@@ -260,8 +363,9 @@ def model_card(m: Mapping[str, Any]) -> str:
         row("linear regression from the inputs + sex (CV)", m["linear_regression_cv_mae_mm"]), "",
         "Held-out figures (odd ids): `benchmarks/ansur_bones.py` -> `benchmarks/results/ansur_bones.json`.", "",
         "**Limits**: adults 17-58 of the US Army (fit, young, few very old or obese people); Anny bodies fitted to "
-        "five outside measurements; the learned part changes bone lengths and two breadths only (joint positions "
-        "elsewhere, bone cross-sections and the spine follow the rules); predictions are clipped to 3 training "
+        "five outside measurements; the learned part changes four bone lengths, two breadths and four vertical "
+        "offsets only (joint positions elsewhere, bone cross-sections and the spine follow the rules; the knee "
+        "shift moves the tibia against the femur, the ankle shift stretches the feet vertically); predictions are clipped to 3 training "
         "s.d. per PCA component; children or bodies far from the training range get the clipped correction.", "",
     ])
 

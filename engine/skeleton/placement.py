@@ -406,6 +406,9 @@ class SubjectSkeleton:
     #: correction applied to the rule skeleton (None for the rules)
     placement: str = "rules"
     shape_vector: NDArray[np.float64] | None = None
+    #: the body's floor (its lowest rest vertex, world z mm; ANSUR's bony heights are measured
+    #: from it, :func:`engine.skeleton.shape.bony_heights_mm`); None when not known
+    floor_mm: float | None = None
 
     @property
     def tree(self) -> KinematicTree:
@@ -780,6 +783,7 @@ def place_skeleton(rest_vertices_mm: Any, landmarks: LandmarkSet, generic: Gener
     v = np.asarray(rest_vertices_mm, dtype=np.float64)
     skin = landmarks.as_dict(v)
     sk = _place_rules(v, skin, g, translation_mm, ik_iterations)
+    sk.floor_mm = float(v[:, 2].min())
     if skeleton == "learned":
         from .learned import learned_model, learned_skeleton
 

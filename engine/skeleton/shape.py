@@ -21,6 +21,8 @@ from .kinematics import ConstantCurvatureJoint, KinematicTree
 
 #: the quantities a stretch changes (mm), in the order of the skeleton shape vector
 QUANTITIES = ("femur", "tibia", "humerus", "forearm", "biacromial", "bicristal")
+#: the vertical shifts a stretch applies (mm, up; see :func:`stretch_skeleton`), in the order of the skeleton shape vector
+SHIFTS = ("ankle", "knee", "pelvis", "acromion")
 #: the bodies of each length segment (scaled together about the proximal joint) and its end joints
 LENGTH_SEGMENTS = {
     "femur": (("femur",), "hip", "walker_knee"),
@@ -57,16 +59,18 @@ HEIGHTS = {"trochanterionheight": "trochanterion_r", "lateralfemoralepicondylehe
            "iliocristaleheight": "iliocristale_r", "acromialheight": "acromion_r"}
 
 
-def bony_heights_mm(skeleton: Any, floor_mm: float) -> dict[str, float]:
+def bony_heights_mm(skeleton: Any, floor_mm: float, points: Mapping[str, NDArray] | None = None) -> dict[str, float]:
     """ANSUR's bony landmark heights (:data:`HEIGHTS`, mm) of a placed skeleton at rest: the
     landmarks' world height (LPS +z) above ``floor_mm`` (the body's sole, e.g. its lowest
-    vertex; ANSUR measures standing, from the floor)."""
-    p = skeleton.bony_points()
+    vertex; ANSUR measures standing, from the floor). ``points``: the skeleton's
+    :meth:`~engine.skeleton.placement.SubjectSkeleton.bony_points` when already at hand."""
+    p = skeleton.bony_points() if points is None else points
     w = skeleton.world.apply_np(np.array([p[n] for n in HEIGHTS.values()]))
     return {k: float(z - floor_mm) for k, z in zip(HEIGHTS, w[:, 2])}
 
 
-def stretch_skeleton(skeleton: Any, residuals_mm: Mapping[str, float], meshes: bool = True) -> Any:
+def stretch_skeleton(skeleton: Any, residuals_mm: Mapping[str, float], meshes: bool = True,
+                     shifts_mm: Mapping[str, float] | None = None, frames: tuple | None = None) -> Any:
     """A copy of a :class:`~engine.skeleton.placement.SubjectSkeleton` whose bones carry the
     residuals (mm, :data:`QUANTITIES`), as per-segment scale factors ``(L + r) / L``
     (``L`` the skeleton's own :meth:`~engine.skeleton.placement.SubjectSkeleton.measurements_mm`):
@@ -76,13 +80,30 @@ def stretch_skeleton(skeleton: Any, residuals_mm: Mapping[str, float], meshes: b
       the joints below follow (the knee moves with the femur, the foot with the tibia, ...);
     * bicristal breadth: the pelvis (bones, hip joints and bony points) stretched laterally
       about its mid-plane;
-    * bi-acromial breadth: each scapula (with the arm below it) moved sideways by ``r / 2``.
+    * bi-acromial breadth: each scapula (with the arm below it) moved sideways by ``r / 2``;
 
-    ``meshes=False`` leaves the bone meshes as they are (for measuring only: faster).
+    and the vertical shifts ``shifts_mm`` (:data:`SHIFTS`, mm, model +Y = world +z, up):
+
+    * ``ankle``: the tibia and everything above it rise by the shift; the feet (talus,
+      calcaneus, toes) are stretched vertically about the floor (``skeleton.floor_mm``; without
+      it the feet's lowest bone vertex) so that their soles stay;
+    * ``knee``: the femur and everything above it rise against the tibia (the knee joint
+      offset in the femur moves down: the lateral femoral epicondyle -> tibiale gap grows);
+    * ``pelvis``: the pelvis stretched vertically about its hip joint centres so that the
+      iliac crests rise by the shift (hips, legs and the spine's base stay);
+    * ``acromion``: each scapula (with the arm) rises by the shift.
+
+    Whatever moves the pelvis (the legs' lengths, ``ankle``, ``knee``) is taken up by the
+    lumbar arc: the thorax, arms and head stay where the body has them (``acromion`` apart).
+    ``meshes=False`` leaves the bone meshes as they are (for measuring only: faster);
+    ``frames``: the skeleton's own :meth:`~engine.skeleton.placement.SubjectSkeleton.rest_frames`
+    when already at hand.
     """
+    shifts = {k: 1e-3 * float((shifts_mm or {}).get(k, 0.0)) for k in SHIFTS}  # m
+    up = np.array([0.0, 1.0, 0.0])  # model frame (OpenSim +Y = world +z)
     tree: KinematicTree = skeleton.tree
     names = tree.body_names
-    world, centres, bony = skeleton.rest_frames()
+    world, centres, bony = frames if frames is not None else skeleton.rest_frames()
     meas = measure_bony(bony)
     # per body: an affine map (model frame at rest) applied to its meshes, bony points and child joints
     maps: dict[int, tuple[NDArray, NDArray]] = {}
@@ -95,48 +116,68 @@ def stretch_skeleton(skeleton: Any, residuals_mm: Mapping[str, float], meshes: b
     pel = names.index("pelvis")
     k = (meas["bicristal"] + residuals_mm.get("bicristal", 0.0)) / meas["bicristal"]
     mid = 0.5 * (bony["iliocristale_r"] + bony["iliocristale_l"])
-    maps[pel] = affine_about(mid, bony["iliocristale_r"] - bony["iliocristale_l"], k)
+    a1, b1 = affine_about(mid, bony["iliocristale_r"] - bony["iliocristale_l"], k)
+    hips = 0.5 * (centres["hip_r"] + centres["hip_l"])
+    h_crest = float((mid - hips) @ up)
+    a2, b2 = affine_about(hips, up, (h_crest + shifts["pelvis"]) / h_crest)
+    maps[pel] = (a2 @ a1, a2 @ b1 + b2)
     lateral = bony["acromion_r"] - bony["acromion_l"]
     lateral /= np.linalg.norm(lateral)
-    shift = {s: sg * 0.5e-3 * residuals_mm.get("biacromial", 0.0) * lateral for s, sg in (("r", 1.0), ("l", -1.0))}
+    shift = {s: sg * 0.5e-3 * residuals_mm.get("biacromial", 0.0) * lateral + shifts["acromion"] * up
+             for s, sg in (("r", 1.0), ("l", -1.0))}
 
     def local(i: int) -> tuple[NDArray, NDArray]:
         """The body's map in its own frame at rest: x_local -> A x_local + b."""
-        a, b = maps[i]
-        t = world[i]
-        r, p = t[:3, :3], t[:3, 3]
-        return r.T @ a @ r, r.T @ (a @ p + b - p)
+        return _local(maps[i], world[i])
 
+    # the legs' change moves the feet (their bones lie within ~20 mm of the sole): given the
+    # stature, longer legs mean a shorter trunk, so the pelvis is moved by the mean ankle shift
+    # the other way (and up by the ankle shift) and the lumbar arc takes up the difference --
+    # feet, thorax, arms and head stay where the body has them
+    joints = list(tree.joints)
+    spine = dict(skeleton.model.spine)
+    a_p, b_p = maps[pel]
+    ankle = {}
+    for s in ("r", "l"):
+        hip = a_p @ centres[f"hip_{s}"] + b_p
+        a_f, _ = maps[names.index(f"femur_{s}")]
+        knee = hip + a_f @ (centres[f"walker_knee_{s}"] - centres[f"hip_{s}"]) - shifts["knee"] * up
+        a_t, _ = maps[names.index(f"tibia_{s}")]
+        ankle[s] = knee + a_t @ (centres[f"ankle_{s}"] - centres[f"walker_knee_{s}"])
+    delta = 0.5 * ((ankle["r"] - centres["ankle_r"]) + (ankle["l"] - centres["ankle_l"]))  # m, model frame
+    move = shifts["ankle"] * up - delta  # the pelvis' (root's) move
+    # the feet: stretched vertically (about each body's own joint: one map of the whole foot)
+    # so that the ankle follows the tibia while the sole stays on the floor
+    floor_y = _floor_y(skeleton, world)
+    for s in ("r", "l"):
+        h = float((centres[f"ankle_{s}"] @ up) - floor_y)
+        rise = float((ankle[s] + move - centres[f"ankle_{s}"]) @ up)
+        if abs(rise) > 1e-12 and h > 1e-3:
+            for body in ("talus", "calcn", "toes"):
+                i = names.index(f"{body}_{s}")
+                maps[i] = affine_about(centres[tree.joint_names[i]], up, max(h + rise, 0.2 * h) / h)
+    i_lum = names.index("lumbar_body")
     x_pf = tree.parent_offsets.copy()
     for j, p in enumerate(tree.parents):
         if p in maps:
-            a, b = local(p)
+            # the spine's base (L5/S1) takes the pelvis' widening only: the crests' rise over the hips
+            # is the ilium's, and the lumbar arc would otherwise have to give up what it takes
+            a, b = local(p) if not (p == pel and j == i_lum) else _local((a1, b1), world[p])
             x_pf[j, :3, 3] = a @ x_pf[j, :3, 3] + b
         if names[j] in ("scapula_r", "scapula_l"):
             r_p = world[p][:3, :3]
             x_pf[j, :3, 3] += r_p.T @ shift[names[j][-1]]
-    # the legs' change moves the feet (their bones lie within ~20 mm of the sole): given the
-    # stature, longer legs mean a shorter trunk, so the pelvis is moved by the mean ankle shift
-    # the other way and the lumbar arc takes up the difference -- feet, thorax, arms and head
-    # stay where the body has them
-    joints = list(tree.joints)
-    spine = dict(skeleton.model.spine)
-    ankle = {}
-    for s in ("r", "l"):
-        a_f, b_f = maps[names.index(f"femur_{s}")]
-        knee = a_f @ centres[f"walker_knee_{s}"] + b_f
-        a_t, b_t = maps[names.index(f"tibia_{s}")]
-        ankle[s] = knee + a_t @ (centres[f"ankle_{s}"] - centres[f"walker_knee_{s}"])
-    delta = 0.5 * ((ankle["r"] - centres["ankle_r"]) + (ankle["l"] - centres["ankle_l"]))  # m, model frame
+        if names[j] in ("tibia_r", "tibia_l"):  # the knee shift: the tibia down against the femur
+            x_pf[j, :3, 3] -= world[p][:3, :3].T @ (shifts["knee"] * up)
     root = tree.parents.index(-1)
-    x_pf[root, :3, 3] -= delta
-    i_lum = names.index("lumbar_body")
+    x_pf[root, :3, 3] += move
     lum = joints[i_lum]
     if isinstance(lum, ConstantCurvatureJoint):
         base = world[tree.parents[i_lum]] @ tree.parent_offsets[i_lum]
         chord = centres["lumbar_spine"] - base[:3, 3]  # L5/S1 -> T12/L1
         d = float(np.linalg.norm(chord))
-        new_len = lum.length * max(d - float(-delta @ (chord / d)), 0.3 * d) / d
+        base_move = a1 @ base[:3, 3] + b1 - base[:3, 3] + move  # the pelvis' widening, then the root's move
+        new_len = lum.length * max(d - float(base_move @ (chord / d)), 0.3 * d) / d
         joints[i_lum] = ConstantCurvatureJoint(lum.indices, new_len)
         for key, seg in spine.items():
             if seg.body == "lumbar_body":
@@ -165,4 +206,28 @@ def stretch_skeleton(skeleton: Any, residuals_mm: Mapping[str, float], meshes: b
                      dict(skeleton.model.rest_in_torso))
     return type(skeleton)(model, skeleton.q_rest.copy(), skeleton.world, dict(skeleton.scales), skeleton.centres,
                            new_bony, skeleton.ik_residual_mm, dict(skeleton.ik), skeleton.placement,
-                           skeleton.shape_vector)
+                           skeleton.shape_vector, getattr(skeleton, "floor_mm", None))
+
+
+def _local(m: tuple[NDArray, NDArray], t: NDArray) -> tuple[NDArray, NDArray]:
+    """A model-frame map ``x -> A x + b`` in the frame ``t`` (4x4, at rest) of a body."""
+    a, b = m
+    r, p = t[:3, :3], t[:3, 3]
+    return r.T @ a @ r, r.T @ (a @ p + b - p)
+
+
+def _floor_y(skeleton: Any, world: NDArray) -> float:
+    """The floor's height in the model frame (m, +Y): ``skeleton.floor_mm`` (world z, mm), or
+    without it the lowest foot bone vertex at rest (or the lowest foot bony point / joint)."""
+    z0 = float(skeleton.world.apply_np(np.zeros(3))[2])
+    dz = float(skeleton.world.apply_np(np.array([0.0, 1.0, 0.0]))[2]) - z0  # mm per m
+    floor = getattr(skeleton, "floor_mm", None)
+    if floor is not None:
+        return (float(floor) - z0) / dz
+    names = skeleton.tree.body_names
+    feet = {names.index(f"{b}_{s}") for b in ("calcn", "toes") for s in ("r", "l")}
+    ys = [float((world[names.index(m.body)][:3, :3] @ m.vertices.T)[1].min() + world[names.index(m.body)][1, 3])
+          for m in skeleton.model.meshes if names.index(m.body) in feet and len(m.vertices)]
+    if not ys:
+        ys = [float(world[i][1, 3]) for i in feet]
+    return min(ys)

@@ -9,8 +9,8 @@ import torch
 
 from intus.engine.errors import InputError
 from intus.engine.skeleton.landmarks import anny_landmarks
-from intus.engine.skeleton.learned import (FEATURES, VECTOR, LearnedSkeleton, apply_vector, body_features,
-                                           fit_vector, learned_model, measurements)
+from intus.engine.skeleton.learned import (FEATURES, N_LOG, SHIFT_UNIT_MM, TARGETS, VECTOR, LearnedSkeleton,
+                                           apply_vector, body_features, fit_vector, learned_model, measurements)
 from intus.engine.skeleton.learned_training import train_skeleton
 from intus.engine.skeleton.placement import place_skeleton
 
@@ -27,25 +27,51 @@ def body(anny):
     return v, place_skeleton(v, anny_landmarks(), skeleton="rules")
 
 
-@pytest.mark.parametrize("v0", [[0.05, -0.08, 0.1, 0.2, -0.05, 0.07], [-0.1, 0.12, -0.04, 0.28, 0.09, -0.12]])
+@pytest.mark.parametrize("v0", [[0.05, -0.08, 0.1, 0.2, -0.05, 0.07, -0.3, -0.12, 0.4, 0.1],
+                                [-0.1, 0.12, -0.04, 0.28, 0.09, -0.12, 0.25, 0.1, -0.3, -0.2]])
 def test_vector_fit_recovers_a_known_vector_from_its_own_measurements(body, v0):
+    """Lengths, breadths and the four height shifts (the six bony heights above the floor)
+    recovered from the 12 measurements of the skeleton they made."""
     _, rules = body
     v0 = np.array(v0)
+    assert rules.floor_mm is not None
     target = measurements(apply_vector(rules, v0))
-    assert np.abs(target - measurements(rules)).max() > 10.0  # a real change, not the prior's zero
+    assert target.shape == (len(TARGETS),) and np.all(np.isfinite(target))
+    change = target - measurements(rules)
+    assert np.abs(change).max() > 10.0 and np.abs(change[N_LOG:]).max() > 20.0  # a real change, heights too
     fit = fit_vector(rules, target)
     assert fit.converged and fit.iterations < 30
-    # the prior (s.d. 0.25) biases the solution by about (1/0.25^2) / (400 mm)^2 ~ 1e-4
-    np.testing.assert_allclose(fit.v, v0, atol=5e-4)
+    # the prior (s.d. 0.25) biases the solution by about (1/0.25^2) / (100..400 mm)^2 ~ 1e-4..2e-3
+    np.testing.assert_allclose(fit.v[:N_LOG], v0[:N_LOG], atol=5e-4)
+    np.testing.assert_allclose(fit.v[N_LOG:] * SHIFT_UNIT_MM, v0[N_LOG:] * SHIFT_UNIT_MM, atol=0.3)  # mm
     assert np.abs(fit.residual_mm).max() < 0.1
 
 
 def test_vector_changes_the_skeleton_measurements_by_its_factors(body):
     _, rules = body
-    v = np.array([0.1, -0.05, 0.0, 0.15, 0.05, -0.08])
+    v = np.array([0.1, -0.05, 0.0, 0.15, 0.05, -0.08, 0.0, 0.0, 0.0, 0.0])
     m0, m1 = measurements(rules), measurements(apply_vector(rules, v))
     # the forearm's stretch moves the radiale: the humerus changes a little too
-    np.testing.assert_allclose(m1 / m0, np.exp(v), atol=0.02)
+    np.testing.assert_allclose(m1[:N_LOG] / m0[:N_LOG], np.exp(v[:N_LOG]), atol=0.02)
+    # the legs' change keeps the feet: the malleolus stays, the tibiale and trochanterion follow the lengths
+    h0, h1 = dict(zip(TARGETS, m0)), dict(zip(TARGETS, m1))
+    # (the malleolus tip lies ~20 mm beyond the ankle centre along the tibia: -5 % moves it ~1 mm)
+    assert h1["lateralmalleolusheight"] == pytest.approx(h0["lateralmalleolusheight"], abs=2.0)
+    assert h1["tibialheight"] - h1["lateralmalleolusheight"] == pytest.approx(h1["tibia"], abs=1e-6)
+    assert h1["trochanterionheight"] - h1["lateralfemoralepicondyleheight"] == pytest.approx(h1["femur"], abs=1e-6)
+    # each shift moves its heights by its millimetres (the thorax, and so the acromion, stays otherwise)
+    for k, moved in ((6, "lateralmalleolusheight"), (7, "lateralfemoralepicondyleheight"), (8, "iliocristaleheight"),
+                     (9, "acromialheight")):
+        e = np.zeros(len(VECTOR))
+        e[k] = 0.2
+        sk = apply_vector(rules, e)
+        h = dict(zip(TARGETS, measurements(sk)))
+        assert h[moved] - h0[moved] == pytest.approx(0.2 * SHIFT_UNIT_MM, abs=1.0), (k, moved)
+        assert h["acromialheight"] - h0["acromialheight"] == pytest.approx(20.0 if k == 9 else 0.0, abs=1.0)
+        np.testing.assert_allclose(measurements(sk)[:N_LOG], m0[:N_LOG], atol=0.5)  # lengths kept
+        # the feet stay on the floor: the lowest bone vertex where the rules had it
+        low = min(float(m.vertices[:, 2].min()) for m in sk.bone_meshes())
+        assert low == pytest.approx(min(float(m.vertices[:, 2].min()) for m in rules.bone_meshes()), abs=3.0)
     with pytest.raises(InputError):
         apply_vector(rules, np.zeros(5))
 
@@ -75,16 +101,50 @@ def test_trained_regressor_beats_the_rules_in_cross_validation(tmp_path, anny):
     assert m["subjects"] == 12 and m["men"] + m["women"] == 12
     qs = m["quantities"]
     cv, rules = (np.array([m[k][q] for q in qs]) for k in ("cv_mae_mm", "rules_mae_mm"))
-    assert cv.mean() < rules.mean(), (cv, rules)
-    # and on every quantity the rules get systematically wrong (|mean error| > 10 mm: forearm,
-    # humerus, breadths, ...), which is what a dozen subjects can teach
+    assert cv.mean() < 0.7 * rules.mean(), (cv, rules)
+    # and on most quantities the rules get systematically wrong (|mean error| > 10 mm: forearm,
+    # humerus, bony heights, ...), which is what a dozen subjects can teach (not on all: on 8
+    # training subjects one short man whose femur is 90 mm longer than the rules' costs the femur)
     biased = [i for i, q in enumerate(qs) if abs(m["rules_bias_mm"][q]) > 10.0]
-    assert len(biased) >= 3 and np.all(cv[biased] < rules[biased]), (qs, cv, rules)
+    better = [i for i in biased if cv[i] < rules[i]]
+    assert len(biased) >= 6 and len(better) >= 0.75 * len(biased), (qs, cv, rules)
+    assert {"tibialheight", "iliocristaleheight"} <= {qs[i] for i in better}  # the heights are learned too
     assert m["vector_fit_max_residual_mm"] < 0.5
     mdl = LearnedSkeleton.load(tmp_path / "learned_skeleton.npz")
-    np.testing.assert_allclose(mdl.alpha, [m["alpha"][q] for q in qs])
+    np.testing.assert_allclose(mdl.alpha, [m["alpha"][k] for k in VECTOR])
     assert mdl.basis.shape[1] == len(VECTOR)
     saved = json.loads((tmp_path / "learned_skeleton.json").read_text())
     assert saved["cv_mae_mm"] == pytest.approx(m["cv_mae_mm"])
     card = (tmp_path / "MODEL_CARD.md").read_text()
     assert "even subject ids" in card and "17-58" in card
+
+
+def test_training_chunk_returns_plain_arrays_and_reuses_cached_body_fits(tmp_path):
+    """The worker's share of the training set comes back as NPZ bytes (read without pickle);
+    a second run reads each subject's body fit from the cache (one Anny evaluation instead of
+    a fit) and gives the same pairs."""
+    import io
+    import time
+
+    from intus.engine.skeleton.ansur import load_ansur, split
+    from intus.engine.skeleton.learned_training import TrainingSet, _training_chunk, body_cache_dir
+
+    train, _ = split(load_ansur())
+    rows = [train[0], next(r for r in train if r["sex"] != train[0]["sex"])]
+    bodies = body_cache_dir(tmp_path, 16, 2, 0)
+    job = (rows, 16, 2, 0, tmp_path, 1, bodies, False)
+    blob = _training_chunk(job)
+    assert isinstance(blob, bytes)
+    with np.load(io.BytesIO(blob), allow_pickle=False) as z:  # plain arrays: no object arrays anywhere
+        assert set(z.files) == set(TrainingSet.FIELDS) and all(z[f].dtype != object for f in z.files)
+    ts = TrainingSet.from_bytes(blob)
+    assert list(ts.ids) == [r["id"] for r in rows] and list(ts.sex) == [r["sex"] for r in rows]
+    assert ts.x.shape == (2, len(FEATURES)) and ts.v.shape == (2, len(VECTOR))
+    assert ts.jac.shape == (2, len(TARGETS), len(VECTOR)) and np.all(np.isfinite(ts.jac))
+    assert np.abs(ts.m_fit - ts.truth).max() < 0.5  # the 12 targets met by the fitted vectors
+    assert sorted(f.name for f in bodies.iterdir()) == sorted(f"{r['id']}_{r['sex']}.npz" for r in rows)
+    t0 = time.perf_counter()
+    again = TrainingSet.from_bytes(_training_chunk(job))
+    assert time.perf_counter() - t0 < 60.0
+    for f in TrainingSet.FIELDS:
+        np.testing.assert_array_equal(getattr(again, f), getattr(ts, f))
