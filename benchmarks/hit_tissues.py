@@ -3,7 +3,7 @@ predictor, the same network without the shape code, chance, and the classical MR
 segmentation of the same scans; inference time and peak memory.
 
     .venv/bin/python benchmarks/hit_tissues.py [--seed 202] [--count 30] [--model M.npz]
-        [--baseline NOSHAPE.npz] [--chance chance.npz] [--threads 1] [--mm-count 1]
+        [--baseline NOSHAPE.npz] [--chance chance.npz] [--threads 1] [--mm-count 1] [--card MODEL_CARD.md]
 
 Phantoms ``0 .. count-1`` of ``--seed`` (:func:`engine.hit.data.phantom_example`: 4 x 4 x 10 mm
 MRI, cached under ``$INTUS_HIT_CACHE``; a seed the shipped model was not trained on: it used
@@ -22,7 +22,10 @@ truth BT of HIT's bones -- long bones and hip, :data:`engine.segmentation.mri.BT
 with the other bones' voxels left out of the scoring), LT, SAT, IMVAT; tissue fraction of the
 body (all but E) and its absolute error in percentage points. ``--mm-count`` phantoms are
 also predicted on a 2 mm grid around the body (time, points evaluated). Figures:
-``benchmarks/results/hit_tissues.json``, rewritten after every phantom.
+``benchmarks/results/hit_tissues.json``, rewritten after every phantom. ``--card``: at the end,
+the model card's section "Voxel scores on held-out phantoms" is (re)written from these figures
+(:func:`card_section`; everything above it, the trainer's card, is kept) and the card's hash in
+the ``model_card.json`` beside it is refreshed.
 """
 from __future__ import annotations
 
@@ -69,6 +72,63 @@ def summary(rows: list[dict], method: str) -> dict:
     return out
 
 
+CARD_SECTION = "## Voxel scores on held-out phantoms"
+METHOD_NAMES = {"hit": "this network", "no_shape_code": "same network, no shape code (HIT's published design)",
+                "chance": "chance (training occupancy, 20 mm cells)", "mri_classic": "classical MRI segmentation"}
+
+
+def card_section(result: dict, training: dict | None = None) -> str:
+    """The model card's benchmark section (Markdown) from a ``hit_tissues`` result
+    (:func:`_results.write_result`'s dict); ``training``: the weights' ``model_card.json``
+    (its command and time are quoted)."""
+    num = result["numbers"]
+    lines = []
+    if training:
+        lines += ["## How these weights were made", "",
+                  f"`{training.get('command')}` ({training.get('seconds', 0) / 60:.0f} min, {training.get('threads')} "
+                  f"thread(s), {training.get('date')}; phantoms simulated once and cached under `$INTUS_HIT_CACHE`). "
+                  "The no-shape-code baseline below: the same command with `--option use_shape=false`.", ""]
+    lines += [CARD_SECTION, "",
+             f"{num['phantoms']} phantoms of seed {num['seed']} (4 x 4 x 10 mm MRI, known bodies as fits), "
+             f"`benchmarks/hit_tissues.py` on {result['date'][:10]} (`benchmarks/results/hit_tissues.json`, "
+             f"commit {result['machine'].get('commit')}):", "",
+             "| method | Dice BT | BT (long bones + hip only) | LT | SAT | IMVAT | tissue-fraction error (pp, mean of 4) |",
+             "| --- | --- | --- | --- | --- | --- | --- |"]
+    for m, s in num["summary"].items():
+        d = s["dice_mean"]
+        cells = [f"{d[k]:.2f}" if d.get(k) is not None else "-" for k in ("BT", "BT_long_hip", "LT", "SAT", "IMVAT")]
+        lines.append(f"| {METHOD_NAMES.get(m, m)} | " + " | ".join(cells) + f" | {s['fraction_error_pp_mean_all']:.2f} |")
+    t = num["inference_mri_grid"]
+    lines += ["", f"Inference on the MRI grid: median {t['seconds_median']:.1f} s, p95 {t['seconds_p95']:.1f} s, "
+              f"peak traced memory {t['peak_traced_memory_mib_median']:.0f} MiB ({t['threads']} thread(s), "
+              f"load average {result['machine'].get('load_average_1min')} at the end, on a shared "
+              f"{result['machine'].get('cores')}-core machine)."]
+    for r in num.get("inference_2mm_grid", []):
+        lines.append(f"2 mm grid around the whole body ({r['phantom']}, {r['evaluated_points']} points evaluated of "
+                     f"{r['voxels']} voxels): {r['seconds']:.0f} s ({t['threads']} thread(s); network "
+                     f"{r['seconds_network']:.0f} s, canonical map {r['seconds_canonical']:.0f} s, meshes "
+                     f"{r['seconds_meshes']:.0f} s).")
+    return "\n".join(lines) + "\n"
+
+
+def update_card(card: Path, result: dict) -> None:
+    """Replace (or append) :data:`CARD_SECTION` in ``card`` and refresh its hash in the
+    ``model_card.json`` beside it."""
+    import json
+
+    from intus.engine.atomic import sha256_file, write_text_atomic
+
+    text = card.read_text() if card.is_file() else ""
+    head = text.split("## How these weights were made")[0].split(CARD_SECTION)[0].rstrip("\n")
+    meta = card.parent / "model_card.json"
+    m = json.loads(meta.read_text()) if meta.is_file() else None
+    write_text_atomic(card, (head + "\n\n" if head else "") + card_section(result, m))
+    if m is not None:
+        if card.name in m.get("files", {}):
+            m["files"][card.name] = {"bytes": card.stat().st_size, "sha256": sha256_file(card)}
+            write_text_atomic(meta, json.dumps(m, indent=1, default=str) + "\n")
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seed", type=int, default=202)
@@ -79,6 +139,8 @@ def main() -> int:
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--mm-count", type=int, default=1)
     ap.add_argument("--no-classic", action="store_true", help="skip the classical segmentation")
+    ap.add_argument("--card", type=Path, default=None,
+                    help="model card (MODEL_CARD.md) whose benchmark section is rewritten at the end")
     args = ap.parse_args()
 
     import torch
@@ -143,10 +205,14 @@ def main() -> int:
                       "timings on a shared 2-core machine (other jobs running; see load_average)"],
             "per_phantom": rows, "wall_seconds": time.perf_counter() - t_start,
         }
-        write_result("hit_tissues", numbers, settings={k: str(v) for k, v in vars(args).items()})
+        result_path = write_result("hit_tissues", numbers, settings={k: str(v) for k, v in vars(args).items()})
         s = numbers["summary"]
         print(f"{ex.name}: " + "; ".join(f"{m} " + " ".join(f"{k} {v:.2f}" for k, v in s[m]["dice_mean"].items()
                                                           if v is not None) for m in methods), flush=True)
+    if args.card is not None and rows:
+        import json
+
+        update_card(args.card, json.loads(Path(result_path).read_text()))
     return 0
 
 

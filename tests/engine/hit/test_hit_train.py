@@ -57,8 +57,9 @@ def test_two_phantoms_train_a_network_that_beats_chance_on_a_third(phantoms, stu
     pred = predict_tissues(net, test.fit, test.labels.geometry, test.labels.shape, sex=test.sex, meshes=False)
     # chance from the same training points (the trainer's sampling, same seed)
     ps = point_set(phantoms[:2], 20000, seed, net.spec.canonical, code_names())
-    # the loss's class weights (inverse sqrt of the training points' class shares) are in the header
-    w = class_weights(ps.classes)
+    # the loss's class weights (the default exponent 0.375 of the training points' class shares) are in the header
+    assert net.spec.training["class_weighting"] == "0.375"
+    w = class_weights(ps.classes, 0.375)
     assert net.spec.training["class_weights"] == pytest.approx(dict(zip(("E", "BT", "LT", "SAT", "IMVAT"), w)))
     share = np.bincount(ps.classes, minlength=5) / len(ps.classes)
     assert float((share * w).sum()) == pytest.approx(1.0)
@@ -83,5 +84,10 @@ def test_class_weights_follow_inverse_sqrt_frequency():
     assert w[4] == pytest.approx(w[1])  # absent: the largest present weight
     assert float((f * w).sum()) == pytest.approx(1.0)
     assert np.all(class_weights(classes, "none") == 1.0)
-    with pytest.raises(Exception, match="class_weighting"):
-        class_weights(classes, "focal")
+    assert class_weights(classes, 0.5) == pytest.approx(w)  # inverse_sqrt is the exponent 0.5
+    mild = class_weights(classes, "0.25")  # the CLI may pass the exponent as text
+    assert mild[1] / mild[0] == pytest.approx(2.0 ** 0.5) and float((f * mild).sum()) == pytest.approx(1.0)
+    assert np.all(class_weights(classes, 0) == 1.0)
+    for bad in ("focal", 1.5, -0.1):
+        with pytest.raises(Exception, match="class_weighting"):
+            class_weights(classes, bad)
