@@ -153,7 +153,7 @@ def evaluate_subjects(job: tuple) -> dict[str, list]:
     learned = None if bodies_only else learned_model(model_path)
     other = learned_model(other_path) if other_path and not bodies_only else None
     cached = load_bodies(samples, seed)
-    out: dict[str, list] = {k: [] for k in ("pl", "pr", "pg", "fr", "fr0", "prich", "t_rules", "t_learned", "t_body",
+    out: dict[str, list] = {k: [] for k in ("pl", "ph", "pr", "pg", "fr", "fr0", "prich", "t_rules", "t_learned", "t_body",
                                             "n_eval", "conv", "c_learned", "ids", "body", "pother", "wrist")}
     t1 = time.perf_counter()
     with cpu_fit_mode(1):
@@ -186,6 +186,7 @@ def evaluate_subjects(job: tuple) -> dict[str, list]:
             tb = time.perf_counter()
             sk = learned_skeleton(rules, verts, lms.as_dict(verts), learned)  # = place_skeleton's default
             tc, cc = time.perf_counter(), time.process_time()
+            sk_h = learned_skeleton(rules, verts, lms.as_dict(verts), learned, heights=True)
             out["t_rules"].append(tb - ta)
             out["t_learned"].append(tc - ta)
             out["c_learned"].append(cc - ca)
@@ -193,6 +194,8 @@ def evaluate_subjects(job: tuple) -> dict[str, list]:
             m_r, m_l = rules.measurements_mm(), sk.measurements_mm()
             out["pr"].append([m_r[k] for k in QUANTITIES] + list(bony_heights_mm(rules, floor).values()))
             out["pl"].append([m_l[k] for k in QUANTITIES] + list(bony_heights_mm(sk, floor).values()))
+            m_h = sk_h.measurements_mm()
+            out["ph"].append([m_h[k] for k in QUANTITIES] + list(bony_heights_mm(sk_h, floor).values()))
             rm = rig_joint_measures(model, joints)
             out["pg"].append([rm[k] for k in QUANTITIES] + [np.nan] * len(HEIGHTS))
             skin = lms.as_dict(verts)
@@ -314,7 +317,8 @@ def main(argv: list[str] | None = None) -> int:
     mae = lambda p: np.abs(p - truth).mean(0)  # noqa: E731
     bias = lambda p: (p - truth).mean(0)  # noqa: E731
     corr = lambda p: [float(np.corrcoef(p[:, k], truth[:, k])[0, 1]) for k in range(len(names))]  # noqa: E731
-    methods = [("Intus, learned", pred_learned), ("Intus, rules", pred_rules),
+    methods = [("Intus, learned", pred_learned), ("Intus, learned with height shifts", np.array(res["ph"])),
+               ("Intus, rules", pred_rules),
                ("linear regression", pred_lin), ("Anny rig joints", pred_rig)]
     if args.other_model:
         methods += [("learned, other model", np.array(res["pother"]))]

@@ -389,11 +389,11 @@ class PlacedSkeleton:
 
 def skeleton_bones_in_body(model: Any, phenotype: dict[str, float], tissues: BodyTissues,
                            residuals_mm: dict[str, float] | None = None,
-                           cancel: Any = None) -> PlacedSkeleton:
+                           cancel: Any = None, placement: str = "learned") -> PlacedSkeleton:
     """The subject's skeleton-in-body posed in the lying body of ``tissues``.
 
     The rig of the phenotype (:func:`engine.skeleton.rig.build_rig`: the BSM placed in the
-    rest body, skin and bones on one tree) is fitted to the lying skin (same topology:
+    rest body by ``placement``, ``"learned"`` or ``"rules"``, skin and bones on one tree) is fitted to the lying skin (same topology:
     vertex and joint correspondence -- pose-robust regressed joints plus the rest-pose
     glenohumeral centres --, warm-started from the rest pose: the lying pose only lowers the
     arms); the skeleton then gets the bone-length ``residuals_mm``
@@ -403,7 +403,7 @@ def skeleton_bones_in_body(model: Any, phenotype: dict[str, float], tissues: Bod
     from ..skeleton.rig import build_rig
 
     residuals = dict(residuals_mm or {})
-    rig = build_rig(model, phenotype)
+    rig = build_rig(model, phenotype, skeleton=placement)
     skin = tissues.skin.vertices
     if len(skin) != rig.n_vertices:
         raise ModelError("the phantom body and its rig have different topologies")

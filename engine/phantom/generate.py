@@ -81,7 +81,9 @@ class PhantomSettings:
     ``compression_mm``: fixed table depth, or None for the BMI rule;
     ``pose``: None (the lying pose) or ``"random"`` (a seeded pose drawn per subject: arms
     abducted, elbows flexed, legs apart, head turned; body and bones moved together,
-    :mod:`engine.phantom.pose`; needs ``bones`` ``"skeleton"`` or ``"none"``).
+    :mod:`engine.phantom.pose`; needs ``bones`` ``"skeleton"`` or ``"none"``);
+    ``placement``: how the true skeleton is placed in the body before its bone-length residuals
+    (:func:`engine.skeleton.placement.place_skeleton`: ``"learned"``, the default, or ``"rules"``).
     """
 
     mri_spacing: tuple[float, float, float] = (2.0, 2.0, 10.0)
@@ -93,6 +95,7 @@ class PhantomSettings:
     tissue: TissueModel = field(default_factory=TissueModel)
     table: TableSettings = field(default_factory=TableSettings)
     pose: str | None = None
+    placement: str = "learned"
 
 
 def compression_depth(bmi: float) -> float:
@@ -307,6 +310,10 @@ def simulate_phantom(seed: int, index: int = 0, sex: str | None = None,
     if cfg.bones not in ("skeleton", "rough", "none"):
         raise InputError(f"phantom bones must be 'skeleton', 'rough' or 'none', not {cfg.bones!r}")
     check_pose(cfg.pose)
+    from ..skeleton.placement import PLACEMENTS
+
+    if cfg.placement not in PLACEMENTS:
+        raise InputError(f"a phantom's skeleton placement is one of {', '.join(PLACEMENTS)}, not {cfg.placement!r}")
     if cfg.pose is not None and cfg.bones == "rough":
         raise InputError("a posed phantom needs the skeleton bones (or none), not the rough placement")
     progress = _as_progress(progress)
@@ -324,7 +331,8 @@ def simulate_phantom(seed: int, index: int = 0, sex: str | None = None,
         from .pose import Posing
 
         posing = Posing(model, fit.phenotype, draw_bone_residuals(subject.sex, rng_bones),
-                        np.random.default_rng(seed_sequence(seed, index).spawn(6)[5]), cfg.pose, cancel)
+                        np.random.default_rng(seed_sequence(seed, index).spawn(6)[5]), cfg.pose, cancel,
+                        cfg.placement)
     free = build_tissues(subject, fit, rng_tissue, model=model, tm=cfg.tissue,
                          progress=progress.sub(0.08, 0.2), cancel=cancel, deform=posing)
     bones_note = "none"
@@ -336,7 +344,7 @@ def simulate_phantom(seed: int, index: int = 0, sex: str | None = None,
             bones_note = SKELETON_PLACEMENT
     elif cfg.bones == "skeleton":
         skeleton = skeleton_bones_in_body(model, fit.phenotype, free, draw_bone_residuals(subject.sex, rng_bones),
-                                          cancel)
+                                          cancel, cfg.placement)
         free = attach_bones(free, skeleton.bones, cfg.tissue)
         bones_note = SKELETON_PLACEMENT
     elif cfg.bones == "rough":
@@ -388,6 +396,8 @@ def _settings_dict(cfg: PhantomSettings) -> dict[str, Any]:
     d = asdict(cfg)
     if d.get("pose") is None:  # the lying pose: the settings read as before the pose option
         d.pop("pose", None)
+    if d.get("placement") == "learned":  # the default: read as before the placement option
+        d.pop("placement", None)
     return json.loads(json.dumps(d, default=lambda o: list(o) if isinstance(o, tuple) else str(o)))
 
 

@@ -233,9 +233,11 @@ class Posing:
     ``truth`` the pose truth (:func:`pose_truth`)."""
 
     def __init__(self, model: Any, phenotype: Mapping[str, float], residuals_mm: Mapping[str, float],
-                 rng: np.random.Generator, kind: str = "random", cancel: Any = None) -> None:
+                 rng: np.random.Generator, kind: str = "random", cancel: Any = None,
+                 placement: str = "learned") -> None:
         check_pose(kind)
         self.model, self.phenotype, self.residuals = model, dict(phenotype), dict(residuals_mm)
+        self.placement = placement
         self.rng, self.kind, self.cancel = rng, kind, cancel
         self.placed: Any = None
         self.truth: dict[str, Any] | None = None
@@ -243,7 +245,8 @@ class Posing:
     def __call__(self, lying: BodyTissues) -> BodyTissues:
         from .bones import rajagopal_rest_bones, skeleton_bones_in_body
 
-        placed = skeleton_bones_in_body(self.model, self.phenotype, lying, self.residuals, self.cancel)
+        placed = skeleton_bones_in_body(self.model, self.phenotype, lying, self.residuals, self.cancel,
+                                        self.placement)
         movements = draw_pose(self.rng)
         sk = placed.skeleton
         q1 = posed_q(sk, placed.q, movements)

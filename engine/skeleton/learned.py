@@ -378,18 +378,27 @@ def learned_model(path: str | None = None) -> LearnedSkeleton:
 
 
 def learned_skeleton(rules: Any, vertices_mm: Any, landmarks_mm: Mapping[str, Any],
-                     model: LearnedSkeleton | None = None) -> Any:
+                     model: LearnedSkeleton | None = None, heights: bool = False) -> Any:
     """The learned skeleton of a body: the rule skeleton ``rules`` changed by the predicted
-    shape vector (``skeleton.placement = "learned"``, ``skeleton.shape_vector`` set; the
-    floor, where ``rules`` lacks it, is the body's lowest vertex)."""
+    shape vector (``skeleton.shape_vector`` set; the floor, where ``rules`` lacks it, is the
+    body's lowest vertex).
+
+    ``heights=False`` (``skeleton.placement = "learned"``, the default placement) applies the
+    bone lengths and breadths only, the vertical shifts set to 0: the shifts match ANSUR's bony
+    heights by moving whole sub-skeletons against each other (the tibia into the talus, the
+    femur against the tibia, the ilium stretched ~1.75x vertically), which no anatomy does; the
+    six lengths and breadths do not depend on them. ``heights=True`` (``"learned-heights"``)
+    applies the whole vector: ANSUR's bony heights, with those artefacts."""
     mdl = model or learned_model()
     if getattr(rules, "floor_mm", None) is None:
         from dataclasses import replace
 
         rules = replace(rules, floor_mm=float(np.asarray(vertices_mm, float)[:, 2].min()))
     v = mdl.predict(body_features(vertices_mm, landmarks_mm, rules))
+    if not heights:
+        v = np.r_[v[:N_LOG], np.zeros(len(v) - N_LOG)]
     sk = apply_vector(rules, v)
-    sk.placement = "learned"
+    sk.placement = "learned-heights" if heights else "learned"
     sk.shape_vector = v
     return sk
 

@@ -763,7 +763,7 @@ def _initial_pose(tree: KinematicTree, jc: JointCentres, g: GenericSkeleton) -> 
 
 
 #: the skeleton placements :func:`place_skeleton` offers
-PLACEMENTS = ("learned", "rules")
+PLACEMENTS = ("learned", "learned-heights", "rules")
 
 
 def place_skeleton(rest_vertices_mm: Any, landmarks: LandmarkSet, generic: GenericSkeleton | None = None,
@@ -772,8 +772,10 @@ def place_skeleton(rest_vertices_mm: Any, landmarks: LandmarkSet, generic: Gener
     """Place, scale and orient the BSM inside a body given its rest surface ``(N, 3)``
     (world LPS mm) and the landmark definitions of its topology. ``translation_mm`` is where
     the model-frame origin lies in the world (the default puts both origins together).
-    ``skeleton``: ``"learned"`` (default) corrects the rule-based skeleton by the model
-    learned from ANSUR II (:func:`engine.skeleton.learned.learned_skeleton`); ``"rules"``
+    ``skeleton``: ``"learned"`` (default) corrects the rule-based skeleton's bone lengths and
+    breadths by the model learned from ANSUR II (:func:`engine.skeleton.learned.learned_skeleton`);
+    ``"learned-heights"`` also applies its vertical shifts (ANSUR's bony heights, by moving
+    sub-skeletons against each other: not anatomical); ``"rules"``
     keeps the rule-based placement described in the module docstring. ``model_path``: a
     learned skeleton trained by ``intus train skeleton`` (``learned_skeleton.npz``) instead of
     the shipped one."""
@@ -784,10 +786,11 @@ def place_skeleton(rest_vertices_mm: Any, landmarks: LandmarkSet, generic: Gener
     skin = landmarks.as_dict(v)
     sk = _place_rules(v, skin, g, translation_mm, ik_iterations)
     sk.floor_mm = float(v[:, 2].min())
-    if skeleton == "learned":
+    if skeleton in ("learned", "learned-heights"):
         from .learned import learned_model, learned_skeleton
 
-        sk = learned_skeleton(sk, v, skin, learned_model(str(model_path)) if model_path else None)
+        sk = learned_skeleton(sk, v, skin, learned_model(str(model_path)) if model_path else None,
+                              heights=skeleton == "learned-heights")
     return sk
 
 

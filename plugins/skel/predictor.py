@@ -153,7 +153,9 @@ MODEL_FILE = FileSetting(
 SKELETON = ChoiceSetting(
     "skeleton", "Skeleton placement",
     help="Learned from ANSUR II (default) or the rule-based placement it corrects", default="learned",
-    choices=(("learned", "learned from ANSUR II"), ("rules", "rule-based placement")))
+    choices=(("learned", "learned from ANSUR II"),
+             ("learned-heights", "learned, with its vertical shifts (ANSUR's bony heights; not anatomical)"),
+             ("rules", "rule-based placement")))
 
 
 def check_learned_model(path: Path) -> str | None:

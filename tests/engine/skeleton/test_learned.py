@@ -83,8 +83,16 @@ def test_default_placement_is_the_shipped_learned_model(anny, body):
     assert sk.placement == "learned" and rules.placement == "rules" and sk.shape_vector.shape == (len(VECTOR),)
     x = body_features(v, lms.as_dict(v), rules)
     assert x.shape == (len(FEATURES),) and np.all(np.isfinite(x))
-    np.testing.assert_allclose(sk.shape_vector, learned_model().predict(x))
+    full = learned_model().predict(x)
+    n = N_LOG  # the default applies the lengths and breadths, not the vertical shifts
+    np.testing.assert_allclose(sk.shape_vector, np.r_[full[:n], np.zeros(len(VECTOR) - n)])
     np.testing.assert_allclose(measurements(sk), measurements(apply_vector(rules, sk.shape_vector)))
+    # "learned-heights" applies the whole vector: the same lengths and breadths, other heights
+    hk = place_skeleton(v, lms, skeleton="learned-heights")
+    assert hk.placement == "learned-heights"
+    np.testing.assert_allclose(hk.shape_vector, full)
+    np.testing.assert_allclose(measurements(hk)[:n], measurements(sk)[:n], atol=0.5)
+    assert np.abs(measurements(hk)[n:] - measurements(sk)[n:]).max() > 5.0
     # the rules leave the forearm ~60 mm short of ANSUR's (README): the learned model lengthens it
     assert measurements(sk)[3] > measurements(rules)[3] + 20.0
     # the bones follow the skeleton's tree: same meshes, posed where the stretched bones are
