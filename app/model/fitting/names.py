@@ -55,6 +55,9 @@ DISPLAY_NAMES: dict[str, str] = {
     "forearm_abduction_deg": "Forearm abduction (degrees)",
     "leg_abduction_deg": "Leg abduction (degrees)",
     "pose_init": "Start from the estimated pose",
+    "warmup_steps": "Learning-rate ramp (steps)",
+    "converge_tol": "Convergence tolerance (relative energy change)",
+    "hand_anterior_mm": "Hand prior spread in front of the thighs (mm)",
     # options: flags and per-kind settings
     "flag_below_iou": "Flag below IoU",
     "flag_mean_mm": "Flag above mean distance (mm)",
