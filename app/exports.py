@@ -57,11 +57,15 @@ def write_meshes(meshes: list[Mesh], path: str | Path) -> Path:
     return p
 
 
+def _prediction_of(layer: Layer) -> Any:
+    """The prediction ``layer`` (or its group) belongs to, else ``None``."""
+    return getattr(layer, "prediction", None) or getattr(getattr(layer, "group", None), "prediction", None)
+
+
 def skeleton_result(layer: Layer) -> dict[str, Any] | None:
     """The skeleton prediction's result ``layer`` belongs to (with a ``skeleton`` rig and
     ``joint_centres``), else ``None``."""
-    pred = getattr(layer, "prediction", None) or getattr(getattr(layer, "group", None), "prediction", None)
-    result = getattr(pred, "result", None)
+    result = getattr(_prediction_of(layer), "result", None)
     return result if isinstance(result, dict) and "joint_centres" in result else None
 
 
@@ -87,8 +91,7 @@ def export_osim(result: dict[str, Any], folder: str | Path, name: str = "skel", 
 
 def _predictor_of(win: Any, layer: Layer) -> Any:
     """The registered predictor that made the layer's prediction (None if it is not installed)."""
-    pred = getattr(layer, "prediction", None) or getattr(getattr(layer, "group", None), "prediction", None)
-    name = getattr(pred, "predictor", None)
+    name = getattr(_prediction_of(layer), "predictor", None)
     from intus.engine.errors import ModelError
 
     try:

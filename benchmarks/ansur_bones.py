@@ -114,9 +114,7 @@ def load_bodies(samples: int, seed: int) -> dict:
 
 
 def save_bodies(samples: int, seed: int, ids: list, body: list) -> None:
-    import io
-
-    from intus.engine.atomic import write_bytes_atomic
+    from intus.engine.atomic import write_npz_atomic
     from intus.engine.skeleton.ansur import LOCAL, TOLERANCE
 
     old = load_bodies(samples, seed)
@@ -126,11 +124,8 @@ def save_bodies(samples: int, seed: int, ids: list, body: list) -> None:
         z = np.load(f, allow_pickle=False)
         have = set(ids)
         keep += [(int(i), b) for i, b in zip(z["ids"], z["body"]) if int(i) not in have]
-    buf = io.BytesIO()
-    np.savez(buf, ids=np.array([k[0] for k in keep]), body=np.array([k[1] for k in keep]),
-             settings=np.array(repr((LOCAL, TOLERANCE))))
-    f.parent.mkdir(parents=True, exist_ok=True)
-    write_bytes_atomic(f, buf.getvalue())
+    write_npz_atomic(f, ids=np.array([k[0] for k in keep]), body=np.array([k[1] for k in keep]),
+                     settings=np.array(repr((LOCAL, TOLERANCE))))
 
 
 def evaluate_subjects(job: tuple) -> dict[str, list]:

@@ -12,7 +12,7 @@ import stat
 import tempfile
 import threading
 from pathlib import Path
-from typing import Callable, Iterator
+from typing import Any, Callable, Iterator
 
 _UMASK_LOCK = threading.Lock()
 
@@ -73,6 +73,19 @@ def atomic_path(target: str | Path) -> Iterator[Path]:
 def write_bytes_atomic(target: str | Path, data: bytes) -> None:
     with atomic_path(target) as tmp:
         tmp.write_bytes(data)
+
+
+def write_npz_atomic(target: str | Path, **arrays: Any) -> None:
+    """``arrays`` as an uncompressed NPZ at ``target`` (parent folders made), atomically;
+    read back with ``np.load(..., allow_pickle=False)`` (no object arrays here)."""
+    import io
+
+    import numpy as np
+
+    buf = io.BytesIO()
+    np.savez(buf, **arrays)
+    Path(target).parent.mkdir(parents=True, exist_ok=True)
+    write_bytes_atomic(target, buf.getvalue())
 
 
 def write_text_atomic(target: str | Path, text: str) -> None:

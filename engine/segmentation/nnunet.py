@@ -11,8 +11,8 @@ NIfTI voxel order transposed, which is what ``SimpleITKIO`` and ``NibabelIO`` pr
 a NIfTI file written from the same image; for a model trained with
 ``NibabelIOWithReorient`` the array is reoriented to RAS first and the result back.
 
-A model folder runs no code of its own: nnU-Net reads checkpoints with
-``torch.load(weights_only=False)`` (a checkpoint is a pickle, which may name any function);
+A model folder runs no code of its own: nnU-Net's own reading of a checkpoint is an
+unrestricted unpickling (a checkpoint is a pickle, which may name any function);
 Intus reads them itself with ``weights_only=True`` (tensors, plain containers and the numpy
 scalars / arrays of nnU-Net's training log, :func:`load_checkpoint`) and hands nnU-Net the
 loaded dicts. The classes ``plans.json`` names for the network (nnU-Net imports and calls
@@ -239,7 +239,7 @@ _NNUNET_IO = threading.Lock()
 def _nnunet_reads(checkpoints: dict[Path, dict[str, Any]]) -> Iterator[None]:
     """While nnU-Net initialises its predictor, its ``torch.load`` returns the checkpoints
     Intus already read with :func:`load_checkpoint` (by path) and reads any other file the
-    same safe way; nnU-Net's own ``weights_only=False`` never applies. The rest of ``torch``
+    same safe way; nnU-Net's own unrestricted unpickling never applies. The rest of ``torch``
     is unchanged for that module. An nnU-Net that loads checkpoints some other way is refused."""
     import torch
     from nnunetv2.inference import predict_from_raw_data as mod  # type: ignore

@@ -175,14 +175,9 @@ def surrogate(model: Any, sex: str, samples: int, seed: int, cache: Path | None,
                 log(f"surrogate {sex}: {i + 1}/{samples} ({time.perf_counter() - t0:.0f} s)")
         y = np.array(ys)
         if f is not None:
-            import io
+            from ..atomic import write_npz_atomic
 
-            from ..atomic import write_bytes_atomic
-
-            buf = io.BytesIO()
-            np.savez(buf, x=x, y=y)
-            f.parent.mkdir(parents=True, exist_ok=True)
-            write_bytes_atomic(f, buf.getvalue())
+            write_npz_atomic(f, x=x, y=y)
     ok = np.isfinite(y).all(1)
     coef = np.linalg.lstsq(poly_features(x[ok], degree), y[ok], rcond=None)[0]
     return {"coef": coef, "x": x, "y": y, "degree": np.array(degree)}

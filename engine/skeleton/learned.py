@@ -336,17 +336,12 @@ class LearnedSkeleton:
 
     def save(self, path: str | Path, meta: Mapping[str, Any] | None = None) -> None:
         """Write the weights (NPZ, no pickled objects) atomically."""
-        import io
+        from ..atomic import write_npz_atomic
 
-        from ..atomic import write_bytes_atomic
-
-        buf = io.BytesIO()
-        np.savez(buf, x_mean=self.x_mean, x_sd=self.x_sd, coef=self.coef, intercept=self.intercept,
-                 v_mean=self.v_mean, basis=self.basis, z_sd=self.z_sd, alpha=np.asarray(self.alpha, float),
-                 features=np.array(self.features), vector=np.array(VECTOR),
-                 meta=np.array(json.dumps(dict(meta or {}), sort_keys=True)))
-        Path(path).parent.mkdir(parents=True, exist_ok=True)
-        write_bytes_atomic(path, buf.getvalue())
+        write_npz_atomic(path, x_mean=self.x_mean, x_sd=self.x_sd, coef=self.coef, intercept=self.intercept,
+                         v_mean=self.v_mean, basis=self.basis, z_sd=self.z_sd, alpha=np.asarray(self.alpha, float),
+                         features=np.array(self.features), vector=np.array(VECTOR),
+                         meta=np.array(json.dumps(dict(meta or {}), sort_keys=True)))
 
     @classmethod
     def load(cls, path: str | Path) -> "LearnedSkeleton":

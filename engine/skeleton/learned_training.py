@@ -113,15 +113,10 @@ def _cached_body(model: Any, f: Path, key: str, sex: str) -> Any:
 
 
 def _save_body(f: Path, key: str, b: Any) -> None:
-    import io
+    from ..atomic import write_npz_atomic
 
-    from ..atomic import write_bytes_atomic
-
-    buf = io.BytesIO()
-    np.savez(buf, key=np.array(key), x=b.x, local=b.local, start_residual=b.start_residual, residual=b.residual,
-             evaluations=np.array(b.evaluations), converged=np.array(b.converged))
-    f.parent.mkdir(parents=True, exist_ok=True)
-    write_bytes_atomic(f, buf.getvalue())
+    write_npz_atomic(f, key=np.array(key), x=b.x, local=b.local, start_residual=b.start_residual,
+                     residual=b.residual, evaluations=np.array(b.evaluations), converged=np.array(b.converged))
 
 
 def training_set(rows: Sequence[dict], samples: int = 256, degree: int = 3, seed: int = 0,
@@ -213,16 +208,11 @@ def training_set(rows: Sequence[dict], samples: int = 256, degree: int = 3, seed
 def save_training_set(ts: TrainingSet, path: Path) -> None:
     """The training pairs as NPZ (no pickles; the skeletons as their measurements ``m_rules``,
     ``m_fit`` and Jacobians ``jac``), for benchmarks that fit other regressors on the same bodies."""
-    import io
+    from ..atomic import write_npz_atomic
 
-    from ..atomic import write_bytes_atomic
-
-    buf = io.BytesIO()
-    np.savez(buf, ids=ts.ids, sex=ts.sex.astype(str), x=ts.x, v=ts.v, truth=ts.truth, inputs=ts.inputs,
-             m_rules=ts.m_rules, m_fit=ts.m_fit, jac=ts.jac, features=np.array(FEATURES),
-             targets=np.array(TARGETS), vector=np.array(VECTOR), body_residual=ts.body_residual)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    write_bytes_atomic(path, buf.getvalue())
+    write_npz_atomic(path, ids=ts.ids, sex=ts.sex.astype(str), x=ts.x, v=ts.v, truth=ts.truth, inputs=ts.inputs,
+                     m_rules=ts.m_rules, m_fit=ts.m_fit, jac=ts.jac, features=np.array(FEATURES),
+                     targets=np.array(TARGETS), vector=np.array(VECTOR), body_residual=ts.body_residual)
 
 
 #: ridge strengths tried by the cross-validation (on standardised features; large: the mean correction)
