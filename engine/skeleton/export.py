@@ -109,9 +109,9 @@ def write_glb(meshes: Sequence[Mesh], path: str | Path) -> Path:
 
 
 def write_bone_meshes(meshes: Sequence[Mesh], folder: str | Path, formats: Iterable[str] = MESH_FORMATS,
-                      prefix: str = "") -> list[Path]:
-    """One file per bone mesh and format (``<prefix><name>.<ext>``); GLB: one file with all
-    bones (``<prefix>bones.glb``). Returns the written paths."""
+                      prefix: str = "", glb_name: str = "bones") -> list[Path]:
+    """One file per mesh and format (``<prefix><name>.<ext>``, names made file-safe); GLB:
+    one file with all meshes (``<prefix><glb_name>.glb``). Returns the written paths."""
     from ..io.mesh import write_mesh
 
     out_dir = Path(folder)
@@ -123,7 +123,7 @@ def write_bone_meshes(meshes: Sequence[Mesh], folder: str | Path, formats: Itera
     paths = []
     for f in fmts:
         if f == "glb":
-            paths.append(write_glb(meshes, out_dir / f"{prefix}bones.glb"))
+            paths.append(write_glb(meshes, out_dir / f"{prefix}{glb_name}.glb"))
             continue
         for m in meshes:
             p = out_dir / f"{prefix}{_safe(m.name)}.{f}"

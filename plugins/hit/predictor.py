@@ -19,7 +19,8 @@ likeliest classes are close; ``dxa_thickness`` with the optional ``dxa`` input),
 :class:`~engine.hit.prediction.TissuePrediction`, not saved with a study).
 :func:`export_result` writes ``tissues.nii.gz``, ``tissues.seg.nrrd``, ``tissues.dcm`` (a DICOM-SEG
 on the source MRI series, its identifiers pseudonymised, when the input was a DICOM series or a
-study holding it and the grid is the MRI's), ``meshes/*.ply`` and
+study holding it and the grid is the MRI's), ``meshes/`` (each tissue surface as OBJ, PLY and
+STL, all of them in one ``tissues.glb``; LPS mm) and
 :func:`engine.hit.products.write_products`' probability maps, uncertainty and volumes
 (JSON / CSV).
 """
@@ -150,10 +151,14 @@ class HitPredictor:
         return out
 
 
-def export_result(result: Mapping[str, Any], folder: str | Path) -> dict[str, Any]:
-    """Write a HIT prediction (module docstring); returns the files written by output."""
+def export_result(result: Mapping[str, Any], folder: str | Path, formats: Any = ("obj", "ply", "stl", "glb")
+                  ) -> dict[str, Any]:
+    """Write a HIT prediction (module docstring); the tissue meshes in each of ``formats``
+    (``meshes/<tissue>.<ext>``, one ``meshes/tissues.glb``); returns the files written by output."""
+    from dataclasses import replace
+
     from intus.engine.io.labels import write_labels_any
-    from intus.engine.io.mesh import write_mesh
+    from intus.engine.skeleton.export import write_bone_meshes
 
     root = Path(folder)
     root.mkdir(parents=True, exist_ok=True)
@@ -167,12 +172,9 @@ def export_result(result: Mapping[str, Any], folder: str | Path) -> dict[str, An
 
         for key, paths in write_products(pred, root).items():
             written[key] = [str(x) for x in paths]
-    meshes = []
-    for m in result.get("meshes") or []:
-        p = root / "meshes" / f"{m.name.replace('HIT ', '').replace(' ', '_')}.ply"
-        write_mesh(m, p)
-        meshes.append(str(p))
-    written["meshes"] = meshes
+    tissues = [replace(m, name=m.name.replace("HIT ", "").replace(" ", "_")) for m in result.get("meshes") or []]
+    written["meshes"] = ([str(p) for p in write_bone_meshes(tissues, root / "meshes", formats, glb_name="tissues")]
+                         if tissues else [])
     src = result.get("source_path")
     if src is not None:  # a DICOM-SEG on the source MRI series, identifiers pseudonymised
         from intus.engine.io.labels import write_dicom_seg

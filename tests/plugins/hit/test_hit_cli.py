@@ -55,8 +55,13 @@ def test_predict_hit_on_a_study_writes_labels_meshes_probabilities_and_volumes(f
     for m in ("LT", "SAT"):
         mesh = read_mesh(out / "meshes" / f"{m}.ply")
         assert len(mesh.faces) > 100
+        for ext in ("obj", "stl"):  # the same surface in the other formats
+            other = read_mesh(out / "meshes" / f"{m}.{ext}")
+            assert len(other.faces) == len(mesh.faces)
+            np.testing.assert_allclose(other.bounds(), mesh.bounds(), atol=0.01)
         lo, hi = mesh.bounds()
         assert np.all(lo > ex.fit.vertices.min(0) - 20) and np.all(hi < ex.fit.vertices.max(0) + 20)
+    assert (out / "meshes" / "tissues.glb").stat().st_size > 1000
     vox_l = float(np.prod(lab.geometry.spacing)) * 1e-6
     rows = {r["tissue"]: r for r in csv.DictReader(open(out / "volumes.csv"))}
     for k, name in ((1, "BT"), (2, "LT"), (3, "SAT")):
