@@ -66,32 +66,41 @@ RICH_ALPHAS = (1e-3, 1e-2, 3e-2, 0.1, 0.3, 1.0, 3.0, 10.0)
 
 
 def load_rich_model(cache: Path, train_rows: dict, fit, features):
-    """The second row's learned regressor: ridge (strength per vector component by 5-fold CV
-    on the skeletons linearised about their fitted vectors, as ``intus train skeleton`` does:
-    :func:`engine.skeleton.learned.cross_validate`) from the body features of the training
-    subjects' fitted bodies (saved by ``intus train skeleton`` in the cache) and their
-    :data:`RICH` measurements to the skeleton vector; None when no saved training set matches."""
-    from intus.engine.skeleton.learned import TARGETS, VECTOR, cross_validate
+    """The second row's learned regressor: ridge (strength per target by 5-fold CV, as
+    ``intus train skeleton`` does: :func:`engine.skeleton.learned.cross_validate`) from the body
+    features of the training subjects' fitted bodies (saved by ``intus train skeleton`` in the
+    cache) and their :data:`RICH` measurements to the bony measurements, with the training
+    vectors' PCA; None when no saved training set matches."""
+    from intus.engine.skeleton.learned import CORE, TARGETS, VECTOR, cross_validate
+    from intus.engine.skeleton.learned_training import SCALES, TrainingSet, core_rows
 
     files = sorted(cache.glob("training_set_n*_s0.npz"), key=lambda f: int(f.name.split("_n")[1].split("_")[0]))
     if not files:
         print("no saved training set: run 'intus train skeleton' first (second row left out)")
         return None
     z = np.load(files[-1], allow_pickle=False)
-    if (tuple(str(f) for f in z["features"]) != tuple(features) or "jac" not in z.files
+    if (tuple(str(f) for f in z["features"]) != tuple(features)
             or tuple(str(f) for f in z["vector"]) != VECTOR or tuple(str(f) for f in z["targets"]) != TARGETS):
         print(f"{files[-1].name} has other features or another skeleton vector (second row left out)")
         return None
-    x = np.c_[z["x"], [[float(train_rows[int(i)][k]) for k in RICH] for i in z["ids"]]]
-    alpha = cross_validate(x, z["v"], z["m_fit"], z["jac"], z["truth"], RICH_ALPHAS, 5, 0)["alpha"]
-    print(f"second row: learned regressor on {len(x)} training bodies + {len(RICH)} more inputs, alpha {alpha}")
-    return fit(x, z["v"], alpha)
+    ts = TrainingSet(*(z[f] if f in z.files else np.zeros(0) for f in TrainingSet.FIELDS))
+    n_core = len(CORE) + len(RICH)  # the extra outside measurements beside the body's own, penalised as they are
+    x = np.c_[core_rows(ts), [[float(train_rows[int(i)][k]) for k in RICH] for i in z["ids"]], z["x"]]
+    cv = cross_validate(x, z["truth"], RICH_ALPHAS, 5, 0, n_core, SCALES)
+    print(f"second row: learned regressor on {len(x)} training bodies + {len(RICH)} more inputs, alpha {cv['alpha']}, "
+          f"surface scale {cv['scale']}")
+    return fit(x, z["truth"], z["v"], cv["alpha"], n_core=n_core, scale=cv["scale"])
 
 
 def bodies_path(samples: int, seed: int) -> Path:
     from intus.engine.paths import cache_dir
 
-    return cache_dir() / "ansur" / f"bodies_fit_n{samples}_s{seed}.npz"
+    import hashlib
+
+    from intus.engine.skeleton.ansur import LOCAL, TOLERANCE
+
+    digest = hashlib.sha1(repr((LOCAL, TOLERANCE)).encode()).hexdigest()[:8]
+    return cache_dir() / "ansur" / f"bodies_fit_n{samples}_s{seed}_{digest}.npz"
 
 
 def load_bodies(samples: int, seed: int) -> dict:
@@ -135,9 +144,10 @@ def evaluate_subjects(job: tuple) -> dict[str, list]:
     os.environ.setdefault("INTUS_ANNY_CACHE_DIR", str(Path.home() / ".cache" / "intus" / "anny"))
     from intus.engine.body.model import cpu_fit_mode
     from intus.engine.paths import cache_dir
-    from intus.engine.skeleton.ansur import QUANTITIES, ansur_inputs, fit_body, fit_model, surrogate
+    from intus.engine.skeleton.ansur import INPUTS, QUANTITIES, ansur_inputs, fit_body, fit_model, surrogate
     from intus.engine.skeleton.landmarks import anny_landmarks
-    from intus.engine.skeleton.learned import apply_vector, body_features, learned_model, learned_skeleton
+    from intus.engine.skeleton.learned import (PLACEMENT_TOL, apply_vector, body_features, core_features, fit_vector,
+                                               learned_model, learned_skeleton)
     from intus.engine.skeleton.placement import generic_skeleton, place_skeleton
     from intus.engine.skeleton.shape import HEIGHTS, bony_heights_mm
 
@@ -149,7 +159,7 @@ def evaluate_subjects(job: tuple) -> dict[str, list]:
     other = learned_model(other_path) if other_path and not bodies_only else None
     cached = load_bodies(samples, seed)
     out: dict[str, list] = {k: [] for k in ("pl", "ph", "pr", "pg", "fr", "fr0", "prich", "t_rules", "t_learned", "t_body",
-                                            "n_eval", "conv", "c_learned", "ids", "body", "pother", "wrist")}
+                                            "n_eval", "conv", "c_learned", "ids", "body", "pother", "wrist", "psurf")}
     t1 = time.perf_counter()
     with cpu_fit_mode(1):
         surs = {s: surrogate(model, s, samples, seed, cache_dir() / "ansur", 3) for s in "MF"}
@@ -179,13 +189,18 @@ def evaluate_subjects(job: tuple) -> dict[str, list]:
             ta, ca = time.perf_counter(), time.process_time()
             rules = place_skeleton(verts, lms, g, skeleton="rules")
             tb = time.perf_counter()
-            sk = learned_skeleton(rules, verts, lms.as_dict(verts), learned)  # = place_skeleton's default
+            # the body's own measurements (what it measures: the inputs plus the fit's residuals) and sex
+            meas = {**dict(zip(INPUTS, np.array([ansur_inputs(r)[k] for k in INPUTS]) + body.residual)),
+                    "female": float(r["sex"] == "F")}
+            sk = learned_skeleton(rules, verts, lms.as_dict(verts), learned, body=meas)  # = place_skeleton's default
             tc, cc = time.perf_counter(), time.process_time()
-            sk_h = learned_skeleton(rules, verts, lms.as_dict(verts), learned, heights=True)
+            sk_h = learned_skeleton(rules, verts, lms.as_dict(verts), learned, heights=True, body=meas)
+            sk_s = learned_skeleton(rules, verts, lms.as_dict(verts), learned)  # the surface alone
+            m_s, floor = sk_s.measurements_mm(), float(verts[:, 2].min())
+            out["psurf"].append([m_s[k] for k in QUANTITIES] + list(bony_heights_mm(sk_s, floor).values()))
             out["t_rules"].append(tb - ta)
             out["t_learned"].append(tc - ta)
             out["c_learned"].append(cc - ca)
-            floor = float(verts[:, 2].min())
             m_r, m_l = rules.measurements_mm(), sk.measurements_mm()
             out["pr"].append([m_r[k] for k in QUANTITIES] + list(bony_heights_mm(rules, floor).values()))
             out["pl"].append([m_l[k] for k in QUANTITIES] + list(bony_heights_mm(sk, floor).values()))
@@ -200,12 +215,14 @@ def evaluate_subjects(job: tuple) -> dict[str, list]:
             out["wrist"].append([float((s_.world.apply_np(s_.bony_points()["radial_styloid_r"]) - ref) @ axis)
                                  for ref in (skin["radial_styloid.R"], wj) for s_ in (rules, sk)])
             if other is not None:
-                sk_o = learned_skeleton(rules, verts, lms.as_dict(verts), other)
+                sk_o = learned_skeleton(rules, verts, lms.as_dict(verts), other, body=meas)
                 m_o = sk_o.measurements_mm()
                 out["pother"].append([m_o[k] for k in QUANTITIES] + list(bony_heights_mm(sk_o, floor).values()))
             if rich is not None:
-                x_r = np.r_[body_features(verts, lms.as_dict(verts), rules), [float(r[k]) for k in RICH]]
-                sk_r = apply_vector(rules, rich.predict(x_r), False)
+                core_r = np.r_[core_features(meas), [float(r[k]) for k in RICH]]
+                pred_r = rich.predict(body_features(verts, lms.as_dict(verts), rules), core_r)
+                v_r = rich.clip(fit_vector(rules, pred_r, tol=PLACEMENT_TOL).v)  # as the placement does
+                sk_r = apply_vector(rules, v_r, False)
                 m_x = sk_r.measurements_mm()
                 out["prich"].append([m_x[k] for k in QUANTITIES] + list(bony_heights_mm(sk_r, floor).values()))
             if (i + 1) % 25 == 0:
@@ -234,7 +251,7 @@ def main(argv: list[str] | None = None) -> int:
     from intus.engine.skeleton.ansur import (INPUTS, QUANTITIES, ansur_inputs, ansur_truth, fit_body, fit_model,
                                              load_ansur, poly_features, split, surrogate)
     from intus.engine.skeleton.landmarks import anny_landmarks
-    from intus.engine.skeleton.learned import FEATURES, MODEL_PATH, _fit
+    from intus.engine.skeleton.learned import FEATURES, MODEL_PATH, _fit, body_measurements
     from intus.engine.skeleton.placement import generic_skeleton, place_skeleton
     from intus.engine.skeleton.shape import HEIGHTS
 
@@ -299,20 +316,25 @@ def main(argv: list[str] | None = None) -> int:
     pl, pr, pg, fr, fr0, prich = (res[k] for k in ("pl", "pr", "pg", "fr", "fr0", "prich"))
     t_rules, t_learned, t_body, n_eval, conv = (res[k] for k in ("t_rules", "t_learned", "t_body", "n_eval", "conv"))
     # placement time of the default (learned) skeleton, on its own (no benchmark worker beside it)
-    quiet, quiet_cpu = [], []
+    quiet, quiet_cpu, quiet_meas = [], [], []
     with cpu_fit_mode(1):
         for r in subset[:10]:
             body = fit_body(model, surs[r["sex"]], r["sex"], ansur_inputs(r))
             ta, ca = time.perf_counter(), time.process_time()
-            place_skeleton(body.vertices, lms, g, model_path=args.model)
+            place_skeleton(body.vertices, lms, g, model_path=args.model,
+                           body={**body.measurements, "female": float(r["sex"] == "F")})
             quiet.append(time.perf_counter() - ta)
             quiet_cpu.append(time.process_time() - ca)
+            tm = time.perf_counter()  # what a caller with the body model pays once per body (engine/skeleton/rig.py)
+            body_measurements(model, model.shape_from_dict(body.phenotype(r["sex"])))
+            quiet_meas.append(time.perf_counter() - tm)
     pred_learned, pred_rules, pred_rig, fit_res, fit_res0 = map(np.array, (pl, pr, pg, fr, fr0))
     names = list(QUANTITIES) + list(HEIGHTS)
     mae = lambda p: np.abs(p - truth).mean(0)  # noqa: E731
     bias = lambda p: (p - truth).mean(0)  # noqa: E731
     corr = lambda p: [float(np.corrcoef(p[:, k], truth[:, k])[0, 1]) for k in range(len(names))]  # noqa: E731
     methods = [("Intus, learned", pred_learned), ("Intus, learned with height shifts", np.array(res["ph"])),
+               ("Intus, learned from the surface alone", np.array(res["psurf"])),
                ("Intus, rules", pred_rules),
                ("linear regression", pred_lin), ("Anny rig joints", pred_rig)]
     if args.other_model:
@@ -388,6 +410,7 @@ def main(argv: list[str] | None = None) -> int:
         "placement_learned_s_alone_mean": float(np.mean(quiet)),
         "placement_learned_cpu_s_alone_mean": float(np.mean(quiet_cpu)),
         "placement_learned_cpu_s_mean": float(np.mean(res["c_learned"])),
+        "body_measurements_s_alone_mean": float(np.mean(quiet_meas)),
         "placement_note": "rules + learned correction per subject inside the benchmark workers (machine shared by "
                           "other jobs); 'alone': place_skeleton (default, learned) timed in the main process "
                           "after the workers, 10 subjects; cpu: process CPU time (1 torch thread), what the placement costs "

@@ -31,14 +31,20 @@ PCA).
 floor ``SubjectSkeleton.floor_mm``) match given ones, by Gauss-Newton on
 ``[(m(v) - m*) / sigma; v / prior_sd]`` with a finite-difference Jacobian, to convergence.
 
-**Regressor** (:class:`LearnedSkeleton`): ridge regression, its strength chosen per vector
-component by K-fold cross-validation, from body features (:func:`body_features`: stature,
-skin-landmark heights, lengths and skeletal breadths, trunk depths, torso tapes (chest, waist,
-buttocks: :func:`torso_tapes`) and the rule skeleton's own measurements, all measured on the
-rest surface, mm) to the vector, the prediction clipped in
-the PCA basis (3 training s.d. per component). Trained by
-:func:`engine.skeleton.learned_training.train_skeleton` (``intus train skeleton``) on the even-id half of ANSUR II, each
-subject's body fitted to the outside measurements only (:mod:`engine.skeleton.ansur`). Weights:
+**Regressor** (:class:`LearnedSkeleton`): ridge regression, its strength chosen per target by
+K-fold cross-validation, from body features (:func:`body_features`: stature, skin-landmark
+heights, lengths and skeletal breadths, trunk depths, torso tapes (chest, waist, buttocks:
+:func:`torso_tapes`), limb tapes and the rule skeleton's own measurements, all measured on the
+rest surface, mm) to the bony measurements :data:`TARGETS` (mm); the shape vector is then
+fitted to the predicted measurements as it is to a training subject's measured ones
+(:func:`fit_vector`) and clipped in the PCA basis of the training subjects' vectors (3 training
+s.d. per component). Predicting the measurements rather than the vector keeps the regression
+linear in what is measured (a ridge to the vector's log factors must also undo the rule
+skeleton's own, body-dependent values: 0.5-1.3 % more error on the tibia, the forearm and three
+heights in 5-fold cross-validation on the 3,030 training subjects). Trained by
+:func:`engine.skeleton.learned_training.train_skeleton` (``intus train skeleton``) on the even-id
+half of ANSUR II, each subject's body fitted to the outside measurements only
+(:mod:`engine.skeleton.ansur`). Weights:
 ``resources/skeleton/learned_skeleton.npz`` (+ ``MODEL_CARD.md``, ``learned_skeleton.json``).
 """
 from __future__ import annotations
@@ -74,6 +80,8 @@ PRIOR_SD = 0.25
 SIGMA_MM = 1.0
 #: predicted PCA coefficients are clipped to this many training s.d.s
 CLIP_SD = 3.0
+#: the placement's vector fit stops at steps below this (log units: 0.04 mm on a 400 mm bone)
+PLACEMENT_TOL = 1e-4
 #: skin landmarks whose height above the sole is a feature
 _HEIGHTS = ("acromion.R", "iliocristale.R", "trochanter.R", "femoral_epicondyle_lat.R", "malleolus_lat.R",
             "radial_styloid.R", "humeral_epicondyle_lat.R", "C7", "suprasternale", "ASIS.R")
@@ -88,6 +96,12 @@ FEATURES = (("stature",) + tuple(f"height_{n}" for n in _HEIGHTS) + tuple(f"brea
             + tuple(f"rules_{q}" for q in QUANTITIES)
             + ("tape_chest",) + tuple(f"tape_waist_{f:.1f}" for f in _WAIST_LEVELS) + ("tape_buttock",)
             + tuple(f"rules_{h}" for h in HEIGHTS) + ("foot_skin", "hand_skin", "tape_thigh", "tape_calf"))
+#: the body's own outside measurements (:func:`engine.body.measure.measure_model` of the body
+#: model's shape, ANSUR's names: what the ANSUR body fit matched; mm, kg)
+BODY = ("stature", "weightkg", "chestcircumference", "waistcircumference", "buttockcircumference")
+#: the core features (:func:`core_features`): the body's measurements, its sex (Anny's gender
+#: parameter: 0 male, 1 female) and the measurements times it (a slope per sex)
+CORE = tuple(f"body_{k}" for k in BODY) + ("female",) + tuple(f"female_x_body_{k}" for k in BODY)
 
 
 def measurements(skeleton: Any, floor_mm: float | None = None) -> NDArray[np.float64]:
@@ -233,6 +247,31 @@ def _model_jacobian(m0: NDArray) -> NDArray[np.float64]:
     return j
 
 
+def core_features(body: Mapping[str, float]) -> NDArray[np.float64]:
+    """The :data:`CORE` features of a body's measurements ``body`` (:data:`BODY` names, mm and
+    kg, plus ``"female"``: Anny's gender parameter, 0 male .. 1 female)."""
+    missing = [k for k in BODY + ("female",) if k not in body or not np.isfinite(float(body[k]))]
+    if missing:
+        raise InputError(f"the body's measurements lack {', '.join(missing)}")
+    m = np.array([float(body[k]) for k in BODY])
+    f = float(body["female"])
+    return np.r_[m, f, f * m]
+
+
+def body_measurements(model: Any, shape: Any, female: float | None = None) -> dict[str, float]:
+    """``{BODY name: value, "female": gender}`` of a body-model shape (``(1, S)``):
+    :func:`engine.body.measure.measure_model` in the model's rest pose (mm, kg; ~0.1 s), the
+    sex from ``female`` or the shape's ``gender`` parameter (Anny)."""
+    from ..body.measure import measure_model
+
+    m = measure_model(model, shape)
+    if female is None:
+        female = float(model.shape_to_dict(shape).get("gender", np.nan))
+    return {"stature": m.stature_mm, "weightkg": m.mass_kg, "chestcircumference": m.chest_mm or np.nan,
+            "waistcircumference": m.waist_mm or np.nan, "buttockcircumference": m.hip_mm or np.nan,
+            "female": float(female)}
+
+
 def body_features(vertices_mm: Any, landmarks_mm: Mapping[str, Any], rules: Any) -> NDArray[np.float64]:
     """Body features (:data:`FEATURES`, mm) of a rest surface (world LPS mm, +z up), its
     skin landmarks ``{name: (3,) mm}`` and the rule skeleton placed in it: stature, skin
@@ -299,17 +338,25 @@ def torso_tapes(vertices_mm: NDArray, lm: Mapping[str, NDArray]) -> list[float]:
     return [chest, *waist, butt]
 
 
+_ARRAYS = ("x_mean", "x_sd", "coef", "intercept", "v_mean", "basis", "z_sd", "alpha", "scale")
+
+
 @dataclass(frozen=True, eq=False)
 class LearnedSkeleton:
-    """The regressor body features -> skeleton shape vector (see the module docstring).
+    """The regressor body -> bony measurements, and the skeleton shape space (see the module
+    docstring).
 
-    ``x_mean``, ``x_sd`` standardise :data:`FEATURES`; ``coef`` (F, D), ``intercept`` (D,)
-    predict the vector (D = 10 components of :data:`VECTOR`; one ridge per component,
-    strength ``alpha[j]``); the prediction's coordinates ``z = (v - v_mean) @ basis.T`` in the
-    training vectors' PCA basis (``basis`` (K, D), rows orthonormal) are clipped to
-    :data:`CLIP_SD` times their training s.d. ``z_sd``, so that a body far from the training
-    range gets a plausible skeleton. A model saved for the earlier six-component vector (the
-    log factors only) loads with zero shifts."""
+    ``features`` name the inputs: the :data:`CORE` features first when the model uses them
+    (``n_core`` of them), then surface features of :data:`FEATURES`; ``x_mean``, ``x_sd``
+    standardise them; ``coef`` (F, T), ``intercept`` (T,) predict the bony measurements
+    :data:`TARGETS` (mm; per target a ridge of strength ``alpha[t]`` with the surface features
+    scaled by ``scale[t]`` at training, i.e. penalised ``1 / scale^2`` times more: folded into
+    ``coef``). ``surface``: the model of the surface features alone, used for a body whose
+    measurements are not known. ``v_mean``, ``basis`` (K, D; rows orthonormal), ``z_sd``: the
+    PCA of the training subjects' fitted shape vectors (OSSO's skeleton PCA): a vector fitted to
+    predicted measurements has its coordinates ``z = (v - v_mean) @ basis.T`` clipped to
+    :data:`CLIP_SD` times their training s.d. (:meth:`clip`), so that a body far from the
+    training range gets a plausible skeleton."""
 
     x_mean: NDArray[np.float64]
     x_sd: NDArray[np.float64]
@@ -319,28 +366,57 @@ class LearnedSkeleton:
     basis: NDArray[np.float64]
     z_sd: NDArray[np.float64]
     alpha: NDArray[np.float64]
+    scale: NDArray[np.float64]
     features: tuple[str, ...] = FEATURES
+    n_core: int = 0
+    surface: "LearnedSkeleton | None" = None
 
-    def predict(self, x: Any) -> NDArray[np.float64]:
-        """Shape vectors ``(N, D)`` (or ``(D,)``) of feature rows ``(N, F)`` (or ``(F,)``): the
-        model's ``features``, or all of :data:`FEATURES` (those the model uses are taken)."""
+    def predict(self, x: Any, body: Mapping[str, float] | NDArray | None = None) -> NDArray[np.float64]:
+        """Bony measurements ``(N, T)`` (or ``(T,)``; mm, :data:`TARGETS`) of surface-feature
+        rows ``x`` ``(N, F)`` (or ``(F,)``: the model's surface features, or all of
+        :data:`FEATURES`), with the body's measurements ``body`` for a model that uses them
+        (one body's ``{name: value}``: :func:`body_measurements`, or core-feature rows
+        ``(N, n_core)``: :func:`core_features`); without them the ``surface`` model answers."""
         xa = np.asarray(x, float)
         one = xa.ndim == 1
         xa = np.atleast_2d(xa)
-        if xa.shape[1] == len(FEATURES) and self.features != FEATURES:  # a model of fewer features
-            xa = xa[:, [FEATURES.index(f) for f in self.features]]
-        v = ((xa - self.x_mean) / self.x_sd) @ self.coef + self.intercept
-        z = (v - self.v_mean) @ self.basis.T
-        v = v + (np.clip(z, -CLIP_SD * self.z_sd, CLIP_SD * self.z_sd) - z) @ self.basis
-        return v[0] if one else v
+        if self.n_core:
+            if body is None:
+                if self.surface is None:
+                    raise ModelError("this learned skeleton needs the body's measurements (stature, weight, "
+                                     "girths, sex)")
+                return self.surface.predict(x)
+            rows = core_features(body) if isinstance(body, Mapping) else np.asarray(body, float)
+            core = np.broadcast_to(rows, (len(xa), self.n_core))
+        surf = self.features[self.n_core:]
+        if xa.shape[1] == len(FEATURES) and surf != FEATURES:  # a model of fewer surface features
+            xa = xa[:, [FEATURES.index(f) for f in surf]]
+        if self.n_core:
+            xa = np.c_[core, xa]
+        m = ((xa - self.x_mean) / self.x_sd) @ self.coef + self.intercept
+        return m[0] if one else m
+
+    def clip(self, v: Any) -> NDArray[np.float64]:
+        """Shape vectors ``v`` (D,) or (N, D) with their PCA coordinates clipped to
+        :data:`CLIP_SD` training s.d.s."""
+        va = np.asarray(v, float)
+        z = (va - self.v_mean) @ self.basis.T
+        return va + (np.clip(z, -CLIP_SD * self.z_sd, CLIP_SD * self.z_sd) - z) @ self.basis
+
+    def _arrays(self, prefix: str = "") -> dict[str, Any]:
+        out: dict[str, Any] = {prefix + k: np.asarray(getattr(self, k), float) for k in _ARRAYS}
+        out[prefix + "features"] = np.array(self.features)
+        out[prefix + "n_core"] = np.array(self.n_core)
+        return out
 
     def save(self, path: str | Path, meta: Mapping[str, Any] | None = None) -> None:
         """Write the weights (NPZ, no pickled objects) atomically."""
         from ..atomic import write_npz_atomic
 
-        write_npz_atomic(path, x_mean=self.x_mean, x_sd=self.x_sd, coef=self.coef, intercept=self.intercept,
-                         v_mean=self.v_mean, basis=self.basis, z_sd=self.z_sd, alpha=np.asarray(self.alpha, float),
-                         features=np.array(self.features), vector=np.array(VECTOR),
+        arrays = self._arrays()
+        if self.surface is not None:
+            arrays.update(self.surface._arrays("surface_"))
+        write_npz_atomic(path, **arrays, targets=np.array(TARGETS), vector=np.array(VECTOR),
                          meta=np.array(json.dumps(dict(meta or {}), sort_keys=True)))
 
     @classmethod
@@ -349,21 +425,33 @@ class LearnedSkeleton:
         if not p.is_file():
             raise ModelError(f"the learned skeleton model {p} is missing: regenerate it with "
                              "'intus train skeleton', or place the skeleton with skeleton='rules'")
-        with np.load(p, allow_pickle=False) as z:
-            feats = tuple(str(f) for f in z["features"])
-            vec = tuple(str(f) for f in z["vector"])
-            if not set(feats) <= set(FEATURES) or vec != VECTOR[:len(vec)] or len(vec) < N_LOG:
-                raise ModelError(f"{p} was trained for other features or another skeleton vector: "
-                                 "regenerate it with 'intus train skeleton'")
-            pad = len(VECTOR) - len(vec)  # an older, shorter vector: the components it lacks stay 0
+        try:
+            with np.load(p, allow_pickle=False) as z:
+                targets = tuple(str(f) for f in z["targets"]) if "targets" in z.files else ()
+                vec = tuple(str(f) for f in z["vector"])
+                parts = [cls._from(z, pre, p) for pre in ("", "surface_") if pre + "coef" in z.files]
+        except (OSError, ValueError, KeyError) as e:
+            raise ModelError(f"{p} is not a learned skeleton model of this Intus ({e}): regenerate it with "
+                             "'intus train skeleton'") from None
+        if targets != TARGETS or vec != VECTOR:
+            raise ModelError(f"{p} was trained for other measurements or another skeleton vector (or by an "
+                             "earlier Intus that regressed the vector itself): regenerate it with "
+                             "'intus train skeleton'")
+        if len(parts) == 2:
+            from dataclasses import replace
 
-            def cols(a: NDArray) -> NDArray:
-                a = np.asarray(a, float)
-                return np.concatenate([a, np.zeros(a.shape[:-1] + (pad,))], -1) if pad else a
+            return replace(parts[0], surface=parts[1])
+        return parts[0]
 
-            alpha = np.asarray(z["alpha"], float)
-            return cls(z["x_mean"], z["x_sd"], cols(z["coef"]), cols(z["intercept"]), cols(z["v_mean"]),
-                       cols(z["basis"]), z["z_sd"], np.r_[alpha, np.ones(pad)] if pad else alpha, feats)
+    @classmethod
+    def _from(cls, z: Any, prefix: str, p: Path) -> "LearnedSkeleton":
+        feats = tuple(str(f) for f in z[prefix + "features"])
+        n_core = int(z[prefix + "n_core"])
+        arrays = {k: np.asarray(z[prefix + k], float) for k in _ARRAYS}
+        if (feats[:n_core] != CORE[:n_core] or not set(feats[n_core:]) <= set(FEATURES)
+                or arrays["coef"].shape != (len(feats), len(TARGETS)) or arrays["basis"].shape[1:] != (len(VECTOR),)):
+            raise ModelError(f"{p} was trained for other features: regenerate it with 'intus train skeleton'")
+        return cls(**arrays, features=feats, n_core=n_core)
 
 
 @lru_cache(maxsize=4)
@@ -373,10 +461,16 @@ def learned_model(path: str | None = None) -> LearnedSkeleton:
 
 
 def learned_skeleton(rules: Any, vertices_mm: Any, landmarks_mm: Mapping[str, Any],
-                     model: LearnedSkeleton | None = None, heights: bool = False) -> Any:
-    """The learned skeleton of a body: the rule skeleton ``rules`` changed by the predicted
-    shape vector (``skeleton.shape_vector`` set; the floor, where ``rules`` lacks it, is the
-    body's lowest vertex).
+                     model: LearnedSkeleton | None = None, heights: bool = False,
+                     body: Mapping[str, float] | None = None) -> Any:
+    """The learned skeleton of a body: the bony measurements :data:`TARGETS` predicted from the
+    body's features (:meth:`LearnedSkeleton.predict`), the shape vector fitted to them
+    (:func:`fit_vector`, as for the training subjects) and clipped in the training vectors' PCA
+    basis (:meth:`LearnedSkeleton.clip`), the rule skeleton ``rules`` changed by it
+    (``skeleton.shape_vector`` set; the floor, where ``rules`` lacks it, is the body's lowest
+    vertex). ``body``: the body's own measurements and sex (:func:`body_measurements`), which
+    the model's core features read; without them the model of the surface features alone
+    predicts (a little less accurately: README).
 
     ``heights=False`` (``skeleton.placement = "learned"``, the default placement) applies the
     bone lengths and breadths only, the vertical shifts set to 0: the shifts match ANSUR's bony
@@ -389,7 +483,10 @@ def learned_skeleton(rules: Any, vertices_mm: Any, landmarks_mm: Mapping[str, An
         from dataclasses import replace
 
         rules = replace(rules, floor_mm=float(np.asarray(vertices_mm, float)[:, 2].min()))
-    v = mdl.predict(body_features(vertices_mm, landmarks_mm, rules))
+    m = mdl.predict(body_features(vertices_mm, landmarks_mm, rules), body)
+    # the whole vector is fitted and clipped (the lengths and breadths do not depend on the
+    # shifts, but the PCA basis couples them), then the shifts are dropped unless asked for
+    v = mdl.clip(fit_vector(rules, m, tol=PLACEMENT_TOL).v)
     if not heights:
         v = np.r_[v[:N_LOG], np.zeros(len(v) - N_LOG)]
     sk = apply_vector(rules, v)
@@ -427,61 +524,70 @@ def _folds(n: int, k: int, seed: int) -> NDArray[np.int64]:
     return np.random.default_rng(seed).permutation(np.arange(n) % k)
 
 
-def linearised(m_fit: NDArray, jac: NDArray, v: NDArray, vp: NDArray) -> NDArray[np.float64]:
-    """Measurements (N, :data:`TARGETS`) of skeletons changed by vectors ``vp`` (N, D), linearised
-    about each subject's fitted vector ``v`` (N, D) with its measurements ``m_fit`` and Jacobian
-    ``jac`` (N, T, D; :func:`vector_jacobian`): ``m_fit + jac (vp - v)`` -- first-order exact;
-    for a 10 % length change the second-order term is ~0.1 mm on a 400 mm bone (the shifts are
-    linear)."""
-    return m_fit + np.einsum("ntd,nd->nt", jac, vp - v)
-
-
-def cross_validate(x: NDArray, v: NDArray, m_fit: NDArray, jac: NDArray, truth: NDArray, alphas: Sequence[float],
-                   folds: int, seed: int) -> dict[str, Any]:
-    """K-fold cross-validation of the whole learner (standardisation, PCA, ridge) for each
-    ridge strength. Errors are those of the held-out subjects' skeletons changed by the
-    predicted vectors, :func:`linearised` about their fitted vectors (``m_fit``, ``jac``),
-    against ``truth`` (N, :data:`TARGETS`, mm). Each vector component takes the strength with
-    the least summed MAE over the targets when only that component is predicted (the others
-    at their fitted values), then, by two sweeps of coordinate descent, the least summed MAE
-    of all components predicted together; the chosen learner is then cross-validated once more. Returns
-    ``alpha`` (D,), the per-target ``mae`` and ``bias`` (mm), ``mae_by_alpha`` (per
-    component) and the cross-validated ``predicted_mm``."""
+def cross_validate(x: NDArray, truth: NDArray, alphas: Sequence[float], folds: int, seed: int, n_core: int = 0,
+                   scales: Sequence[float] = (1.0,)) -> dict[str, Any]:
+    """K-fold cross-validation of the regressor (standardisation and ridge refitted per fold)
+    from features ``x`` (N, F; the first ``n_core`` the core features) to the bony
+    measurements ``truth`` (N, :data:`TARGETS`, mm), for each ridge strength and each scale
+    of the surface features (``scales``; 0 leaves them out); each target takes the pair of
+    least MAE. Returns ``alpha`` and ``scale`` (T,), the per-target ``mae`` and ``bias`` (mm)
+    there, ``mae_by_alpha`` (at the best scale per target) and the cross-validated
+    ``predicted_mm`` (N, T). A placed skeleton measures what is predicted to the vector fit's
+    residual (< 0.5 mm; clipping aside)."""
     fold = _folds(len(x), folds, seed)
+    grid = [(c, a) for c in (scales if n_core else (1.0,)) for a in alphas]
     preds, errs = [], []
-    for a in alphas:
-        vp = np.empty_like(v)
+    for c, a in grid:
+        p = np.empty_like(truth)
         for f in range(folds):
             tr, te = fold != f, fold == f
-            vp[te] = _fit(x[tr], v[tr], a).predict(x[te])
-        preds.append(vp)
-        one = m_fit[:, :, None] + jac * (vp - v)[:, None, :] - truth[:, :, None]  # (N, T, D)
-        errs.append(np.abs(one).mean(0).sum(0))
-    best = np.array(errs).argmin(0)  # per component, the others at their fitted values
-
-    def total(choice: NDArray) -> float:
-        vp = np.stack([preds[c][:, j] for j, c in enumerate(choice)], 1)
-        return float(np.abs(linearised(m_fit, jac, v, vp) - truth).mean(0).sum())
-
-    for _ in range(2):  # coordinate descent on the summed MAE: the components' errors interact in the heights
-        for j in range(v.shape[1]):
-            trial = [total(np.r_[best[:j], i, best[j + 1:]]) for i in range(len(alphas))]
-            best[j] = int(np.argmin(trial))
-    alpha = np.array([alphas[i] for i in best], float)
-    vp = np.empty_like(v)
-    for f in range(folds):
-        tr, te = fold != f, fold == f
-        vp[te] = _fit(x[tr], v[tr], alpha).predict(x[te])
-    m_cv = linearised(m_fit, jac, v, vp)
-    return {"alpha": alpha, "mae": np.abs(m_cv - truth).mean(0), "bias": (m_cv - truth).mean(0),
-            "mae_by_alpha": {float(a): e.tolist() for a, e in zip(alphas, errs)}, "predicted_mm": m_cv}
+            p[te] = _regressor(x[tr], truth[tr], a, n_core, c).predict(x[te][:, n_core:], x[te][:, :n_core])
+        preds.append(p)
+        errs.append(np.abs(p - truth).mean(0))
+    errs_a = np.array(errs)
+    best = errs_a.argmin(0)
+    pred = np.stack([preds[b][:, t] for t, b in enumerate(best)], 1)
+    by_alpha = {float(a): [float(errs_a[[k for k, (c, aa) in enumerate(grid) if aa == a and c == grid[best[t]][0]][0], t])
+                           for t in range(truth.shape[1])] for a in alphas}
+    return {"alpha": np.array([grid[b][1] for b in best], float), "scale": np.array([grid[b][0] for b in best], float),
+            "mae": np.abs(pred - truth).mean(0), "bias": (pred - truth).mean(0), "mae_by_alpha": by_alpha,
+            "predicted_mm": pred}
 
 
-def _fit(x: NDArray, v: NDArray, alpha: Any, keep: float = 0.9999) -> LearnedSkeleton:
+def _regressor(x: NDArray, truth: NDArray, alpha: Any, n_core: int = 0, scale: Any = 1.0) -> LearnedSkeleton:
+    """The ridge part alone (no shape space: a zero-length PCA basis): features ``x`` (the
+    first ``n_core`` core), strength ``alpha`` and surface-feature scale ``scale`` (scalars or
+    per target)."""
+    t = truth.shape[1]
+    alphas = np.broadcast_to(np.asarray(alpha, float), (t,))
+    scales = np.broadcast_to(np.asarray(scale, float), (t,))
     x_mean, x_sd = x.mean(0), x.std(0)
     x_sd = np.where(x_sd > 1e-9, x_sd, 1.0)
-    coef, icpt = ridge((x - x_mean) / x_sd, v, alpha)
+    z = (x - x_mean) / x_sd
+    coef, icpt = np.zeros((x.shape[1], t)), np.zeros(t)
+    for a, c in sorted({(float(a), float(c)) for a, c in zip(alphas, scales)}):
+        cols = np.flatnonzero((alphas == a) & (scales == c))
+        w = np.r_[np.ones(n_core), np.full(x.shape[1] - n_core, c)]
+        keep = w > 0
+        k, i = ridge(z[:, keep] * w[keep], truth[:, cols], a)
+        coef[np.ix_(keep, cols)] = k * w[keep][:, None]
+        icpt[cols] = i
+    d = len(VECTOR)
+    core = CORE[:n_core] + tuple(f"core_{j}" for j in range(len(CORE), n_core))  # other core columns: benchmarks
+    surf = FEATURES if x.shape[1] == n_core + len(FEATURES) else tuple(f"surface_{j}" for j in range(x.shape[1] - n_core))
+    names = core + surf
+    return LearnedSkeleton(x_mean, x_sd, coef, icpt, np.zeros(d), np.zeros((0, d)), np.zeros(0), alphas.copy(),
+                           scales.copy(), names, n_core)
+
+
+def _fit(x: NDArray, truth: NDArray, v: NDArray, alpha: Any, keep: float = 0.9999, n_core: int = 0,
+         scale: Any = 1.0, surface: LearnedSkeleton | None = None) -> LearnedSkeleton:
+    """The learned skeleton of training features ``x`` (the first ``n_core`` core), bony
+    measurements ``truth`` and fitted shape vectors ``v``: the ridge with strengths ``alpha``
+    and surface scales ``scale`` (per target), the vectors' PCA, and ``surface`` (the model for
+    bodies without measurements)."""
+    reg = _regressor(x, truth, alpha, n_core, scale)
     v_mean, basis, _ = pca(v, keep)
     z = (v - v_mean) @ basis.T
-    return LearnedSkeleton(x_mean, x_sd, coef, icpt, v_mean, basis, z.std(0) + 1e-12,
-                           np.broadcast_to(np.asarray(alpha, float), (v.shape[1],)).copy())
+    return LearnedSkeleton(reg.x_mean, reg.x_sd, reg.coef, reg.intercept, v_mean, basis, z.std(0) + 1e-12, reg.alpha,
+                           reg.scale, reg.features, n_core, surface)

@@ -18,17 +18,16 @@ import numpy as np
 from numpy.typing import NDArray
 
 from ..errors import InputError
-from .learned import (FEATURES, MODEL_PATH, TARGETS, VECTOR, _fit, _folds, body_features, cross_validate, fit_vector,
-                      learned_model, measurements, pca, vector_jacobian)
+from .learned import (BODY, CORE, FEATURES, MODEL_PATH, TARGETS, VECTOR, _fit, _folds, body_features, core_features,
+                      cross_validate, fit_vector, learned_model, measurements, pca)
 
 
 @dataclass
 class TrainingSet:
     """Per training subject: ``ids``, ``sex``, features ``x`` (N, F), fitted vectors ``v``
     (N, D), ANSUR truth ``truth`` (N, :data:`TARGETS`, mm) and outside inputs (mm / kg); the
-    rule skeleton's measurements ``m_rules`` (N, T), the fitted skeleton's ``m_fit`` (N, T) and
-    its Jacobian ``jac`` (N, T, D; :func:`engine.skeleton.learned.vector_jacobian` at ``v``:
-    what the cross-validation needs of the skeletons), the vector fit's residuals (mm)."""
+    rule skeleton's measurements ``m_rules`` (N, T), the fitted skeleton's ``m_fit`` (N, T), the
+    vector fit's residuals (mm)."""
 
     ids: NDArray[np.int64]
     sex: NDArray
@@ -38,13 +37,12 @@ class TrainingSet:
     inputs: NDArray[np.float64]
     m_rules: NDArray[np.float64]
     m_fit: NDArray[np.float64]
-    jac: NDArray[np.float64]
     fit_residual_mm: NDArray[np.float64]
     #: the body fit's residuals (:data:`engine.skeleton.ansur.INPUTS`, mm; kg)
     body_residual: NDArray[np.float64]
 
     #: the array fields, in order (all of them: a training set is plain arrays)
-    FIELDS = ("ids", "sex", "x", "v", "truth", "inputs", "m_rules", "m_fit", "jac", "fit_residual_mm", "body_residual")
+    FIELDS = ("ids", "sex", "x", "v", "truth", "inputs", "m_rules", "m_fit", "fit_residual_mm", "body_residual")
 
     def to_bytes(self) -> bytes:
         """NPZ bytes (no pickled objects: :meth:`from_bytes` reads them with ``allow_pickle=False``)."""
@@ -85,8 +83,13 @@ def _body_key(samples: int, degree: int, seed: int) -> str:
 
 
 def body_cache_dir(cache: Path, samples: int, degree: int, seed: int) -> Path:
-    """Where the training subjects' body fits are cached (one NPZ per subject id)."""
-    return Path(cache) / f"train_bodies_n{samples}_d{degree}_s{seed}"
+    """Where the training subjects' body fits are cached (one NPZ per subject id): a folder per
+    body-fit setting (:func:`_body_key`'s digest in its name), so that fits of other settings
+    stay where they are."""
+    import hashlib
+
+    digest = hashlib.sha1(_body_key(samples, degree, seed).encode()).hexdigest()[:8]
+    return Path(cache) / f"train_bodies_n{samples}_d{degree}_s{seed}_{digest}"
 
 
 def _cached_body(model: Any, f: Path, key: str, sex: str) -> Any:
@@ -127,7 +130,7 @@ def training_set(rows: Sequence[dict], samples: int = 256, degree: int = 3, seed
     measurements (:func:`engine.skeleton.ansur.fit_body`: surrogate start, then exact steps on
     the real body with Anny's girth changes), the rule skeleton placed in it, its features
     and the shape vector fitted to the subject's bony measurements and heights
-    (:func:`fit_vector`), with the Jacobian there (:func:`vector_jacobian`).
+    (:func:`fit_vector`).
 
     ``body_cache`` (a folder; only meaningful with the default ``model``): each subject's body
     fit (phenotype and local changes) is saved there by subject id and reused, so a retrain
@@ -193,13 +196,13 @@ def training_set(rows: Sequence[dict], samples: int = 256, degree: int = 3, seed
         for name, val in (("ids", r["id"]), ("sex", r["sex"]), ("x", body_features(verts, lms.as_dict(verts), sk)),
                           ("v", fit.v), ("truth", t), ("inputs", [target[k] for k in INPUTS]),
                           ("m_rules", measurements(sk)), ("m_fit", fit.measurements_mm),
-                          ("jac", vector_jacobian(sk, fit.v)), ("fit_residual_mm", fit.residual_mm),
+                          ("fit_residual_mm", fit.residual_mm),
                           ("body_residual", body.residual)):
             cols[name].append(val)
         prog(0.3 + 0.65 * (i + 1) / len(rows), f"subject {i + 1}/{len(rows)} ({time.perf_counter() - t0:.0f} s)")
     n_t, n_v = len(TARGETS), len(VECTOR)
     empty = {"x": (0, len(FEATURES)), "v": (0, n_v), "truth": (0, n_t), "inputs": (0, len(INPUTS)),
-             "m_rules": (0, n_t), "m_fit": (0, n_t), "jac": (0, n_t, n_v), "fit_residual_mm": (0, n_t),
+             "m_rules": (0, n_t), "m_fit": (0, n_t), "fit_residual_mm": (0, n_t),
              "body_residual": (0, len(INPUTS))}
     return TrainingSet(*(np.array(cols[f]) if (cols[f] and len(cols[f]) == len(cols["ids"])) or f not in empty else np.zeros(empty[f])
                          for f in TrainingSet.FIELDS))
@@ -207,16 +210,25 @@ def training_set(rows: Sequence[dict], samples: int = 256, degree: int = 3, seed
 
 def save_training_set(ts: TrainingSet, path: Path) -> None:
     """The training pairs as NPZ (no pickles; the skeletons as their measurements ``m_rules``,
-    ``m_fit`` and Jacobians ``jac``), for benchmarks that fit other regressors on the same bodies."""
+    ``m_fit``), for benchmarks that fit other regressors on the same bodies."""
     from ..atomic import write_npz_atomic
 
     write_npz_atomic(path, ids=ts.ids, sex=ts.sex.astype(str), x=ts.x, v=ts.v, truth=ts.truth, inputs=ts.inputs,
-                     m_rules=ts.m_rules, m_fit=ts.m_fit, jac=ts.jac, features=np.array(FEATURES),
+                     m_rules=ts.m_rules, m_fit=ts.m_fit, features=np.array(FEATURES),
                      targets=np.array(TARGETS), vector=np.array(VECTOR), body_residual=ts.body_residual)
 
 
 #: ridge strengths tried by the cross-validation (on standardised features; large: the mean correction)
 ALPHAS = (1e-4, 1e-3, 3e-3, 1e-2, 3e-2, 0.1, 0.3, 1.0, 3.0, 10.0, 100.0)
+#: scales of the surface features beside the core ones tried by the cross-validation (0: left out)
+SCALES = (0.0, 0.03, 0.1, 0.3, 1.0)
+
+
+def core_rows(ts: TrainingSet) -> NDArray[np.float64]:
+    """The :data:`CORE` features of the training subjects' fitted bodies: their measurements
+    (the outside inputs plus the body fit's residuals: what the body itself measures) and sex."""
+    meas = ts.inputs + ts.body_residual
+    return np.array([core_features({**dict(zip(BODY, m)), "female": float(sx == "F")}) for m, sx in zip(meas, ts.sex)])
 
 
 def linear_baseline_cv(ts: TrainingSet, folds: int, seed: int) -> NDArray[np.float64]:
@@ -254,7 +266,7 @@ def train_skeleton(out: str | Path | None = None, data: str | Path | None = None
     from ..body.model import cpu_fit_mode
     from ..jobs import no_progress
     from ..paths import cache_dir
-    from .ansur import INPUTS, load_ansur, split
+    from .ansur import INPUTS, TOLERANCE, load_ansur, split
 
     t0 = time.perf_counter()
     prog = progress or no_progress()
@@ -279,8 +291,11 @@ def train_skeleton(out: str | Path | None = None, data: str | Path | None = None
         prog(1.0, f"{len(ts.ids)} body fits cached in {bodies}")
         return {"bodies": int(len(ts.ids)), "cache": str(bodies)}
     save_training_set(ts, cache / f"training_set_n{len(ts.ids)}_s{seed}.npz")
-    cv = cross_validate(ts.x, ts.v, ts.m_fit, ts.jac, ts.truth, ALPHAS, folds, seed)
-    final = _fit(ts.x, ts.v, cv["alpha"])
+    x_core = core_rows(ts)
+    cv = cross_validate(np.c_[x_core, ts.x], ts.truth, ALPHAS, folds, seed, len(CORE), SCALES)
+    cv_s = cross_validate(ts.x, ts.truth, ALPHAS, folds, seed)
+    final = _fit(np.c_[x_core, ts.x], ts.truth, ts.v, cv["alpha"], n_core=len(CORE), scale=cv["scale"],
+                 surface=_fit(ts.x, ts.truth, ts.v, cv_s["alpha"]))
     m_rules = ts.m_rules
     _, _, ratio = pca(ts.v)
     tq = list(TARGETS)
@@ -290,18 +305,24 @@ def train_skeleton(out: str | Path | None = None, data: str | Path | None = None
         "split": "training half: even subject ids; held out (never used here): odd ids",
         "subjects": int(len(ts.ids)), "men": int((ts.sex == "M").sum()), "women": int((ts.sex == "F").sum()),
         "training_half": len(rows) - len(test), "cached_only": bool(cached_only), "seed": seed, "threads": threads, "surrogate_samples": samples,
-        "surrogate_degree": degree, "folds": folds, "alpha": dict(zip(VECTOR, map(float, cv["alpha"]))), "quantities": tq,
+        "surrogate_degree": degree, "folds": folds, "alpha": dict(zip(TARGETS, map(float, cv["alpha"]))),
+        "surface_scale": dict(zip(TARGETS, map(float, cv["scale"]))),
+        "surface_only_alpha": dict(zip(TARGETS, map(float, cv_s["alpha"]))),
+        "core_features": list(CORE), "quantities": tq,
         "features": list(FEATURES), "vector": list(VECTOR), "pca_components": int(final.basis.shape[0]),
         "pca_explained": [float(r) for r in ratio],
         "cv_mae_mm": dict(zip(tq, map(float, cv["mae"]))),
         "cv_bias_mm": dict(zip(tq, map(float, cv["bias"]))),
+        "cv_surface_only_mae_mm": dict(zip(tq, map(float, cv_s["mae"]))),
         "rules_mae_mm": dict(zip(tq, map(float, np.abs(m_rules - ts.truth).mean(0)))),
         "rules_bias_mm": dict(zip(tq, map(float, (m_rules - ts.truth).mean(0)))),
         "linear_regression_cv_mae_mm": dict(zip(tq, map(float, linear_baseline_cv(ts, folds, seed)))),
-        "cv_note": "learned CV errors: the held-out subjects' skeletons linearised about their fitted vectors "
-                   "(engine.skeleton.learned.linearised)",
+        "cv_note": "learned CV errors: the held-out folds' predicted bony measurements (a placed skeleton "
+                   "measures them to the vector fit's residual)",
         "vector_fit_max_residual_mm": float(np.abs(ts.fit_residual_mm).max()),
         "body_fit_mean_abs_residual": dict(zip(INPUTS, map(float, np.nanmean(np.abs(ts.body_residual), 0)))),
+        "body_fit_within_tolerance": float(np.mean(np.all(np.abs(ts.body_residual)
+                                                          <= np.array([TOLERANCE[k] for k in INPUTS]), 1))),
         "mae_by_alpha": cv["mae_by_alpha"], "seconds": round(time.perf_counter() - t0, 1),
     }
     prog(0.95, "writing the model")
@@ -322,13 +343,14 @@ def model_card(m: Mapping[str, Any]) -> str:
     return "\n".join([
         "# Learned skeleton (Intus): model card", "",
         "**What**: a ridge regressor from the body's outside (features measured on the rest surface of the "
-        "fitted body: stature, skin-landmark heights, lengths and breadths, trunk depths, torso tapes (chest, "
-        "waist, buttocks), skin foot and hand lengths, and the rule-based "
-        "skeleton's own bony measurements and heights) to a skeleton shape vector (log factors on the rule-based "
-        "skeleton's femur, tibia, humerus and forearm lengths, bi-acromial and bicristal breadths, and four vertical "
-        "shifts in 100 mm units: the tibia and above over the feet, the femur and above over the tibia, the iliac "
-        "crests over the hips, the shoulder girdle; PCA basis of the training vectors), so that ANSUR's six bony "
-        "heights above the floor are predicted with the lengths. Code: `engine/skeleton/learned.py`; regenerate "
+        "fitted body: stature, skin-landmark heights, lengths and breadths, trunk depths, torso and limb tapes, "
+        "skin foot and hand lengths, and the rule-based skeleton's own bony measurements and heights) to ANSUR's "
+        "bony measurements (femur, tibia, humerus and forearm lengths, bi-acromial and bicristal breadths, six bony "
+        "heights above the floor), and a skeleton shape space: the vector (log factors on the rule-based "
+        "skeleton's six lengths and breadths, four vertical shifts in 100 mm units; PCA basis of the training "
+        "subjects' vectors) is fitted to the predicted measurements as to a training subject's measured ones and "
+        "clipped in the PCA basis. The default placement (`learned`) applies the lengths and breadths; "
+        "`learned-heights` also applies the shifts (see Limits). Code: `engine/skeleton/learned.py`; regenerate "
         "with `intus train skeleton` (all training-half subjects, 2 worker processes; body fits cached).", "",
         f"**Data**: {m['data']}: US Army personnel, adults 17-58 years, both sexes. **Split**: {m['split']}. "
         f"Trained on {m['subjects']} of the {m['training_half']} training-half subjects ({m['men']} men, "
@@ -339,24 +361,30 @@ def model_card(m: Mapping[str, Any]) -> str:
         "**Inputs at training**: each subject's Anny body fitted to stature, weight, chest, waist and buttock "
         f"circumference only (phenotype by least squares on a degree-{m['surrogate_degree']} polynomial surrogate "
         f"of Anny's measurements, {m['surrogate_samples']} Sobol samples per sex, then Gauss-Newton steps on the "
-        "real Anny body with its bust, waist and hip changes; mean absolute residuals "
+        "real Anny body with its bust, waist, hip, thigh, upper-arm and calf changes; mean absolute residuals "
         + ", ".join(f"{k} {v:.1f}" for k, v in m.get("body_fit_mean_abs_residual", {}).items())
-        + " mm (weight kg)); the target vector per subject is fitted (Gauss-Newton with a prior) so that the "
+        + f" mm (weight kg); {100 * m.get('body_fit_within_tolerance', float('nan')):.0f} % of the bodies within "
+        "tolerance on all five); the vector per subject is fitted (Gauss-Newton with a prior) so that the "
         "skeleton's bony measurements and landmark heights equal ANSUR's palpated ones "
         f"(largest residual {m['vector_fit_max_residual_mm']:.2f} mm).", "",
         f"**Metrics** ({m['folds']}-fold cross-validation on the training subjects, MAE mm; the learned rows "
-        "measure the held-out folds' skeletons linearised about their fitted vectors; ridge strengths "
+        "are the held-out folds' predicted measurements; ridge strengths "
         + ", ".join(f"{k} {v:g}" for k, v in m["alpha"].items()) + "):", "",
         "| | " + " | ".join(q) + " |", "| --- |" + " --- |" * len(q),
         row("learned (CV)", m["cv_mae_mm"]), row("learned bias (CV)", m["cv_bias_mm"]),
+        row("learned, surface features only (CV; a body whose measurements are not given)",
+            m["cv_surface_only_mae_mm"]),
         row("rule-based placement", m["rules_mae_mm"]),
         row("linear regression from the inputs + sex (CV)", m["linear_regression_cv_mae_mm"]), "",
         "Held-out figures (odd ids): `benchmarks/ansur_bones.py` -> `benchmarks/results/ansur_bones.json`.", "",
         "**Limits**: adults 17-58 of the US Army (fit, young, few very old or obese people); Anny bodies fitted to "
-        "five outside measurements; the learned part changes four bone lengths, two breadths and four vertical "
-        "offsets only (joint positions elsewhere, bone cross-sections and the spine follow the rules; the knee "
-        "shift moves the tibia against the femur, the ankle shift stretches the feet vertically); predictions are clipped to 3 training "
-        "s.d. per PCA component; children or bodies far from the training range get the clipped correction.", "",
+        "five outside measurements, so the model can carry no more than they say (it ties the regression from "
+        "them); the learned part changes four bone lengths, two breadths and four vertical offsets only (joint "
+        "positions elsewhere, bone cross-sections and the spine follow the rules); the shifts reach ANSUR's bony "
+        "heights by moving sub-skeletons against each other (the tibia into the talus, femur against tibia, the "
+        "ilium stretched), which no anatomy does, so the default placement leaves them out; vectors are clipped "
+        "to 3 training s.d. per PCA component; children or bodies far from the training range get the clipped "
+        "correction.", "",
     ])
 
 

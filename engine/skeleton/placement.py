@@ -768,7 +768,8 @@ PLACEMENTS = ("learned", "learned-heights", "rules")
 
 def place_skeleton(rest_vertices_mm: Any, landmarks: LandmarkSet, generic: GenericSkeleton | None = None,
                    translation_mm: Any = (0.0, 0.0, 0.0), ik_iterations: int = 60,
-                   skeleton: str = "learned", model_path: Any = None) -> SubjectSkeleton:
+                   skeleton: str = "learned", model_path: Any = None,
+                   body: Mapping[str, float] | None = None) -> SubjectSkeleton:
     """Place, scale and orient the BSM inside a body given its rest surface ``(N, 3)``
     (world LPS mm) and the landmark definitions of its topology. ``translation_mm`` is where
     the model-frame origin lies in the world (the default puts both origins together).
@@ -778,7 +779,9 @@ def place_skeleton(rest_vertices_mm: Any, landmarks: LandmarkSet, generic: Gener
     sub-skeletons against each other: not anatomical); ``"rules"``
     keeps the rule-based placement described in the module docstring. ``model_path``: a
     learned skeleton trained by ``intus train skeleton`` (``learned_skeleton.npz``) instead of
-    the shipped one."""
+    the shipped one. ``body``: the body's own measurements and sex
+    (:func:`engine.skeleton.learned.body_measurements` of its model and shape), which the
+    learned model reads beside the surface (without them it predicts from the surface alone)."""
     if skeleton not in PLACEMENTS:
         raise InputError(f"unknown skeleton placement {skeleton!r}: use one of {', '.join(PLACEMENTS)}")
     g = generic or generic_skeleton()
@@ -790,7 +793,7 @@ def place_skeleton(rest_vertices_mm: Any, landmarks: LandmarkSet, generic: Gener
         from .learned import learned_model, learned_skeleton
 
         sk = learned_skeleton(sk, v, skin, learned_model(str(model_path)) if model_path else None,
-                              heights=skeleton == "learned-heights")
+                              heights=skeleton == "learned-heights", body=body)
     return sk
 
 

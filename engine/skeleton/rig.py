@@ -280,10 +280,18 @@ def build_rig(model: Any, shape: Any = None, landmarks: LandmarkSet | None = Non
     model's native transform (LPS mm); the skeleton's model-frame origin is the world
     origin. ``skeleton``: the placement (:func:`~engine.skeleton.placement.place_skeleton`:
     ``"learned"``, the default, or ``"rules"``; ``model_path``: a trained learned skeleton
-    instead of the shipped one)."""
+    instead of the shipped one). The learned placement is given the body's own measurements and
+    sex (:func:`~engine.skeleton.learned.body_measurements`, ~0.1 s)."""
     shape_t, rest = rest_surface(model, shape)
     lms = landmarks or landmarks_for(model.name)
-    sk = place_skeleton(rest, lms, generic, ik_iterations=ik_iterations, skeleton=skeleton, model_path=model_path)
+    body = None
+    if skeleton != "rules":  # the learned model reads the body's own measurements and sex
+        from .learned import body_measurements
+
+        body = body_measurements(model, shape_t)
+        body = body if all(np.isfinite(list(body.values()))) else None  # e.g. no sex parameter: surface only
+    sk = place_skeleton(rest, lms, generic, ik_iterations=ik_iterations, skeleton=skeleton, model_path=model_path,
+                        body=body)
     w = skin_weights(model, sk, rest)
     return Rig(sk, rest, np.asarray(model.faces, np.int64), w, lms, model.name, model.shape_to_dict(shape_t))
 

@@ -21,11 +21,13 @@ def model():
     return fit_model()
 
 
-@pytest.mark.parametrize("sex, x, local", [("F", [0.6, 0.3, 0.7, 0.4], [0.3, -0.4, 0.5]),
-                                           ("M", [0.4, 0.7, 0.3, 0.6], [-0.5, 0.4, -0.3])])
+@pytest.mark.parametrize("sex, x, local", [("F", [0.6, 0.3, 0.7, 0.4], [0.3, -0.4, 0.5, 0.4, 0.3, -0.2]),
+                                           ("M", [0.4, 0.7, 0.3, 0.6], [-0.5, 0.4, -0.3, 0.5, 0.6, 0.3])])
 def test_body_fit_reaches_the_measurements_of_a_known_body(model, tmp_path, sex, x, local):
-    """A body with local girth changes the surrogate (phenotype only) cannot reproduce: the
-    exact steps bring every measurement within tolerance of the known body's."""
+    """A body with local girth changes (torso and limbs: the limbs change the mass, not the
+    torso girths) the surrogate (phenotype only) cannot reproduce: the exact steps bring every
+    measurement within tolerance of the known body's."""
+    assert len(local) == len(LOCAL)
     phen = {**phenotype(sex, x), **dict(zip(LOCAL, local))}
     target = body_measurements(model, phen, surface=False)[0]
     sur = surrogate(model, sex, 24, 1, tmp_path, degree=2)

@@ -9,7 +9,7 @@ import torch
 
 from intus.engine.errors import InputError
 from intus.engine.skeleton.landmarks import anny_landmarks
-from intus.engine.skeleton.learned import (FEATURES, N_LOG, SHIFT_UNIT_MM, TARGETS, VECTOR, LearnedSkeleton,
+from intus.engine.skeleton.learned import (CORE, FEATURES, N_LOG, SHIFT_UNIT_MM, TARGETS, VECTOR, LearnedSkeleton,
                                            apply_vector, body_features, fit_vector, learned_model, measurements)
 from intus.engine.skeleton.learned_training import train_skeleton
 from intus.engine.skeleton.placement import place_skeleton
@@ -83,14 +83,21 @@ def test_default_placement_is_the_shipped_learned_model(anny, body):
     assert sk.placement == "learned" and rules.placement == "rules" and sk.shape_vector.shape == (len(VECTOR),)
     x = body_features(v, lms.as_dict(v), rules)
     assert x.shape == (len(FEATURES),) and np.all(np.isfinite(x))
-    full = learned_model().predict(x)
+    predicted = learned_model().predict(x)
+    assert predicted.shape == (len(TARGETS),)
     n = N_LOG  # the default applies the lengths and breadths, not the vertical shifts
-    np.testing.assert_allclose(sk.shape_vector, np.r_[full[:n], np.zeros(len(VECTOR) - n)])
+    assert np.all(sk.shape_vector[n:] == 0.0)
     np.testing.assert_allclose(measurements(sk), measurements(apply_vector(rules, sk.shape_vector)))
-    # "learned-heights" applies the whole vector: the same lengths and breadths, other heights
+    # the placement is the vector fitted to the predicted measurements, clipped in the training
+    # vectors' PCA basis
+    mdl = learned_model()
+    fit = fit_vector(rules, predicted)
+    assert fit.converged
+    np.testing.assert_allclose(sk.shape_vector[:n], mdl.clip(fit.v)[:n], atol=1e-3)
+    # "learned-heights" applies the whole clipped vector: the same lengths and breadths
     hk = place_skeleton(v, lms, skeleton="learned-heights")
     assert hk.placement == "learned-heights"
-    np.testing.assert_allclose(hk.shape_vector, full)
+    np.testing.assert_allclose(hk.shape_vector, mdl.clip(fit.v), atol=1e-3)
     np.testing.assert_allclose(measurements(hk)[:n], measurements(sk)[:n], atol=0.5)
     assert np.abs(measurements(hk)[n:] - measurements(sk)[n:]).max() > 5.0
     # the rules leave the forearm ~60 mm short of ANSUR's (README): the learned model lengthens it
@@ -99,6 +106,38 @@ def test_default_placement_is_the_shipped_learned_model(anny, body):
     assert len(sk.bone_meshes()) == len(rules.bone_meshes())
     with pytest.raises(InputError):
         place_skeleton(v, lms, skeleton="guess")
+
+
+def test_the_model_reads_the_bodys_measurements_and_falls_back_to_the_surface(anny, body):
+    """The shipped model's core features are the body's own measurements and sex; a body
+    without them is predicted from its surface alone (the surface model), and build_rig
+    supplies them from the body model."""
+    from intus.engine.skeleton.learned import body_measurements, core_features
+
+    v, rules = body
+    lms = anny_landmarks()
+    shape = anny.shape_from_dict({"gender": 0.8, "height": 0.6, "weight": 0.4, "muscle": 0.5, "age": 0.8})
+    meas = body_measurements(anny, shape)
+    assert meas["female"] == pytest.approx(0.8)
+    assert meas["stature"] == pytest.approx(float(np.ptp(v[:, 2])), rel=0.01)
+    assert 30.0 < meas["weightkg"] < 150.0 and 500.0 < meas["waistcircumference"] < 1500.0
+    mdl = learned_model()
+    assert mdl.features[:mdl.n_core] == CORE
+    x = body_features(v, lms.as_dict(v), rules)
+    np.testing.assert_allclose(mdl.predict(x), mdl.surface.predict(x))
+    heavier = mdl.predict(x, {**meas, "weightkg": meas["weightkg"] + 15.0})
+    assert np.abs(heavier - mdl.predict(x, meas)).max() > 0.5  # the body's weight is read
+    with pytest.raises(InputError):
+        core_features({k: meas[k] for k in ("stature", "weightkg")})
+
+
+def test_clipping_keeps_vectors_inside_the_shape_space_and_moves_the_others_to_its_edge():
+    mdl = learned_model()
+    inside = mdl.v_mean + 0.5 * mdl.z_sd[0] * mdl.basis[0]
+    np.testing.assert_allclose(mdl.clip(inside), inside, atol=1e-12)
+    far = mdl.v_mean + 10.0 * mdl.z_sd[0] * mdl.basis[0] - 0.2 * mdl.z_sd[1] * mdl.basis[1]
+    z = (mdl.clip(far) - mdl.v_mean) @ mdl.basis.T
+    assert z[0] == pytest.approx(3.0 * mdl.z_sd[0]) and z[1] == pytest.approx(-0.2 * mdl.z_sd[1])
 
 
 def test_trained_regressor_beats_the_rules_in_cross_validation(tmp_path, anny):
@@ -119,8 +158,12 @@ def test_trained_regressor_beats_the_rules_in_cross_validation(tmp_path, anny):
     assert {"tibialheight", "iliocristaleheight"} <= {qs[i] for i in better}  # the heights are learned too
     assert m["vector_fit_max_residual_mm"] < 0.5
     mdl = LearnedSkeleton.load(tmp_path / "learned_skeleton.npz")
-    np.testing.assert_allclose(mdl.alpha, [m["alpha"][k] for k in VECTOR])
-    assert mdl.basis.shape[1] == len(VECTOR)
+    np.testing.assert_allclose(mdl.alpha, [m["alpha"][k] for k in TARGETS])
+    assert mdl.basis.shape[1] == len(VECTOR) and mdl.coef.shape == (len(CORE) + len(FEATURES), len(TARGETS))
+    assert mdl.surface is not None and mdl.surface.coef.shape == (len(FEATURES), len(TARGETS))
+    # with the body's measurements and without: both models predict, from the same surface
+    m_core, m_surf = (np.array([m[k][q] for q in qs]) for k in ("cv_mae_mm", "cv_surface_only_mae_mm"))
+    assert np.all(np.isfinite(m_core)) and np.all(np.isfinite(m_surf))
     saved = json.loads((tmp_path / "learned_skeleton.json").read_text())
     assert saved["cv_mae_mm"] == pytest.approx(m["cv_mae_mm"])
     card = (tmp_path / "MODEL_CARD.md").read_text()
@@ -148,7 +191,6 @@ def test_training_chunk_returns_plain_arrays_and_reuses_cached_body_fits(tmp_pat
     ts = TrainingSet.from_bytes(blob)
     assert list(ts.ids) == [r["id"] for r in rows] and list(ts.sex) == [r["sex"] for r in rows]
     assert ts.x.shape == (2, len(FEATURES)) and ts.v.shape == (2, len(VECTOR))
-    assert ts.jac.shape == (2, len(TARGETS), len(VECTOR)) and np.all(np.isfinite(ts.jac))
     assert np.abs(ts.m_fit - ts.truth).max() < 0.5  # the 12 targets met by the fitted vectors
     assert sorted(f.name for f in bodies.iterdir()) == sorted(f"{r['id']}_{r['sex']}.npz" for r in rows)
     t0 = time.perf_counter()
