@@ -10,7 +10,7 @@ generator offers it) is rendered as a DXA pair; then, in one run:
 * **osso**: the ``osso`` predictor's chain (:func:`plugins.osso.run_chain`: masks, body fit,
   learned skeleton, refinement to the bone mask);
 * **skel**: the same skeleton before the refinement (what ``intus predict skel`` gives on
-  that body fit);
+  that body fit, with the chain's pinned shoulders: :func:`plugins.skel.predictor.pinned_shoulder_fit`);
 * **template**: the generic BSM scaled to the body's height and posed in the fitted body
   (:func:`engine.skeleton.template.template_rig`, the thesis's Anatomy Transfer baseline;
   skipped when that module is absent);
@@ -19,7 +19,8 @@ generator offers it) is rendered as a DXA pair; then, in one run:
 Metrics against the bone mask M_B computed from the DXA (OSSO's rule): intersection ratio,
 directed HD M_B -> projection (px and mm), Dice, share of the projection inside M_B,
 symmetric HD; against the true bones (``data.dxa_tissues``: the supine body on the table
-that the DXA images, in the DXA's world frame): the 3-D error of the 39 bony landmarks, its
+that the DXA images, in the DXA's world frame): the 3-D error of the bony landmarks
+(:mod:`engine.skeleton.bony`: 39, then 43 with the iliac-crest and heel-pad points), its
 in-plane (coronal) part, its mean signed and absolute part per LPS axis (and the signed
 A-P part per landmark), and the mean symmetric surface distance per bone (vertex to nearest
 vertex, same BSM topology). Times: the whole OSSO prediction (masks, body fit, skeleton,

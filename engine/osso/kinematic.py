@@ -3,8 +3,9 @@ refinement's per-group in-plane similarities, for the ``.osim`` + ``.mot`` expor
 
 The refinement (:mod:`.refine`) moves each bone group ``g`` by a similarity ``T_g`` (world
 LPS mm: a rotation about the A-P axis, an in-plane translation and a uniform scale about the
-group's pivot). A kinematic model cannot take that as it is -- the groups no longer meet
-exactly at their joints (the stitches are a soft term) -- so :func:`moved_skeleton` builds a
+group's pivot; for the forearms and hands then a 3-D turn out of the image plane,
+:func:`.refine.forearm_depth`). A kinematic model cannot take that as it is -- the groups
+no longer meet exactly at their joints (the stitches are a soft term) -- so :func:`moved_skeleton` builds a
 new :class:`~engine.skeleton.placement.SubjectSkeleton` on the same tree, with:
 
 * **bone scales**: every body of group ``g`` is scaled by ``k_g`` about its frame origin
@@ -72,7 +73,7 @@ def _similarity_world(t: GroupTransform) -> NDArray[np.float64]:
     m = np.eye(4)
     m[:3, :3] = k * r
     m[:3, 3] = t.pivot_mm + np.array([t.translation_mm[0], 0.0, t.translation_mm[1]]) - k * r @ t.pivot_mm
-    return m
+    return m if t.post is None else np.asarray(t.post, float) @ m
 
 
 def _world_matrix(world: Any) -> NDArray[np.float64]:
@@ -86,7 +87,8 @@ def group_transforms_from_dicts(groups: Mapping[str, Mapping[str, Any]]) -> dict
     """Group transforms from their :meth:`GroupTransform.to_dict` form (a prediction's
     ``metrics["refinement"]["groups"]``)."""
     return {g: GroupTransform(float(np.radians(d["rotation_deg"])), np.asarray(d["translation_mm"], float),
-                              float(np.log(d["scale"])), np.asarray(d["pivot_mm"], float))
+                              float(np.log(d["scale"])), np.asarray(d["pivot_mm"], float),
+                              None if d.get("post_mm") is None else np.asarray(d["post_mm"], float))
             for g, d in groups.items()}
 
 

@@ -1,6 +1,6 @@
 """Bony landmarks on posed bone meshes (world LPS mm), 3-D and projected onto a DXA grid.
 
-The landmarks are the vertex sets of :mod:`engine.skeleton.bony` (39 points, each a weighted
+The landmarks are the vertex sets of :mod:`engine.skeleton.bony` (43 points, each a weighted
 sum of vertices of one BSM bone mesh), so they follow any transform of the meshes: the
 refined bones carry them as the unrefined ones do, and the phantom's true bones (same
 topology) give the truth.

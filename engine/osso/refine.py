@@ -35,6 +35,30 @@ leaves uncovered has not fallen by ``tol_cover`` (or ``tol_cover_rel`` of itself
 ``patience`` rounds, or after
 ``max_rounds``, and keeps the parameters of the round that covered most of M_B.
 :func:`refine_skeleton` returns the moved bones and joints.
+
+**The forearms' depth** (:func:`forearm_depth`, ``RefineOptions.forearm_depth_weight``): the
+one out-of-plane movement of a supine arm is the elbow's flexion, which lifts the forearm
+and hand towards the viewer (anterior, -y) and shows in the projection only as a shorter
+forearm. After the in-plane fit each forearm turns about its refined elbow so that its
+elbow -> wrist rise is ``weight`` of the way from the body fit's rise to the rise its
+foreshortening asks for (a forearm of the placed skeleton's 3-D length seen with its
+refined projected length: ``sqrt(L^2 - L_p^2)``, when that is the higher one); its
+projection is kept (a similarity about the elbow), and the hand moves with the wrist. Both
+estimates are poor alone (the body fit leaves the forearm near the coronal plane, the
+foreshortening confuses a turned bone with a shorter one); on 8 posed phantoms (seed 1313)
+the mean of the two lowered the wrist landmarks' error (radial / ulnar styloids, MCP3) by
+3-9 mm.
+
+**Superficial bones** (:func:`superficial_depth`, ``RefineOptions.superficial_depth``, off by
+default): where bone lies just under the skin -- the anterior tibial crest, the patella, the
+olecranon -- the group moves along A-P so that the site lies within a soft-tissue band
+(:data:`SUPERFICIAL_SITES`, mm) under the fitted body's skin (``skin_surface``: its mesh,
+world LPS mm), measured along the A-P ray through the site. Off by default because the
+benchmark's phantoms cannot confirm it: their true patellae lie 38 +- 8 mm in front of their
+skin and their tibial crests 6 +- 4 mm (the learned skeleton's knee in the Anny body), and
+the fitted arms' skin lies 15-20 mm anterior of the true arms', so on them the term moves
+the bones away from the truth (8 posed phantoms, seed 1313: landmarks 16.6 -> 20.5 mm with
+it on, the femora 13-19 mm and the forearms up to 34 mm moved).
 """
 from __future__ import annotations
 
@@ -93,18 +117,27 @@ class RefineOptions:
     vertex_points: int = 300
     #: groups that may move (None: all present); the others stay as placed
     groups: tuple[str, ...] | None = None
+    #: the forearms' rise out of the image plane: this share of the way from the body fit's
+    #: to the one their foreshortening asks for (:func:`forearm_depth`; 0: depth kept)
+    forearm_depth_weight: float = 0.5
+    #: move superficial bones into their soft-tissue band under the skin surface given to
+    #: :func:`refine_skeleton` (:func:`superficial_depth`; module docstring: off by default)
+    superficial_depth: bool = False
 
 
 @dataclass
 class GroupTransform:
     """One group's in-plane similarity (module docstring): ``theta_rad`` about the A-P axis
     (from +x Left towards +z Superior), ``translation_mm`` (x, z), ``log_scale``, about
-    ``pivot_mm`` (x, y, z; world LPS)."""
+    ``pivot_mm`` (x, y, z; world LPS); then ``post`` (4x4, world LPS mm, a rotation times a
+    uniform scale plus a translation; ``None``: none), the 3-D turn of a forearm or hand out
+    of the image plane (:func:`forearm_depth`)."""
 
     theta_rad: float
     translation_mm: NDArray[np.float64]
     log_scale: float
     pivot_mm: NDArray[np.float64]
+    post: NDArray[np.float64] | None = None
 
     @property
     def scale(self) -> float:
@@ -120,12 +153,17 @@ class GroupTransform:
         out[..., 0] = self.pivot_mm[0] + k * (c * d[..., 0] - s * d[..., 2]) + self.translation_mm[0]
         out[..., 2] = self.pivot_mm[2] + k * (s * d[..., 0] + c * d[..., 2]) + self.translation_mm[1]
         out[..., 1] = self.pivot_mm[1] + k * d[..., 1]
+        if self.post is not None:
+            out = out @ self.post[:3, :3].T + self.post[:3, 3]
         return out
 
     def to_dict(self) -> dict[str, Any]:
-        return {"rotation_deg": float(np.degrees(self.theta_rad)),
-                "translation_mm": [float(v) for v in self.translation_mm], "scale": self.scale,
-                "pivot_mm": [float(v) for v in self.pivot_mm]}
+        out: dict[str, Any] = {"rotation_deg": float(np.degrees(self.theta_rad)),
+                               "translation_mm": [float(v) for v in self.translation_mm], "scale": self.scale,
+                               "pivot_mm": [float(v) for v in self.pivot_mm]}
+        if self.post is not None:
+            out["post_mm"] = [[float(v) for v in row] for row in self.post]
+        return out
 
 
 @dataclass
@@ -133,7 +171,9 @@ class RefineResult:
     """``bones`` (the refined meshes, same order and names; world LPS mm), ``joint_centres``
     (``{joint: (3,) mm}``), ``transforms`` (``{group: GroupTransform}``), ``history`` (the
     energy after each round), ``terms`` (the final energy terms), ``rounds``, ``converged``,
-    ``seconds``, ``uncovered`` (the share of M_B left uncovered after each round)."""
+    ``seconds``, ``uncovered`` (the share of M_B left uncovered after each round),
+    ``forearms`` (:func:`forearm_depth`'s report per side), ``superficial``
+    (:func:`superficial_depth`'s report per group; empty when off)."""
 
     bones: list[Mesh]
     joint_centres: dict[str, NDArray[np.float64]]
@@ -144,12 +184,15 @@ class RefineResult:
     converged: bool = False
     seconds: float = 0.0
     uncovered: list[float] = field(default_factory=list)
+    forearms: dict[str, dict[str, float]] = field(default_factory=dict)
+    superficial: dict[str, dict[str, float]] = field(default_factory=dict)
 
     def metrics(self) -> dict[str, Any]:
         return {"rounds": self.rounds, "converged": self.converged, "seconds": self.seconds,
                 "energy": self.history[-1] if self.history else float("nan"), "terms": dict(self.terms),
                 "uncovered_share": self.uncovered[-1] if self.uncovered else float("nan"),
-                "groups": {g: t.to_dict() for g, t in self.transforms.items()}}
+                "groups": {g: t.to_dict() for g, t in self.transforms.items()}, "forearms": dict(self.forearms),
+                "superficial": dict(self.superficial)}
 
 
 def _face_points(mesh: Mesh) -> NDArray[np.float64]:
@@ -164,12 +207,15 @@ def _face_points(mesh: Mesh) -> NDArray[np.float64]:
 
 def refine_skeleton(bones: Sequence[Mesh], joint_centres: Mapping[str, Any], bone_mask: Any, geometry: Geometry,
                     skin_mask: Any = None, options: RefineOptions | None = None,
-                    progress: Progress | None = None, cancel: CancelToken | None = None) -> RefineResult:
+                    progress: Progress | None = None, cancel: CancelToken | None = None,
+                    skin_surface: Mesh | None = None) -> RefineResult:
     """Refine posed ``bones`` (world LPS mm; BSM mesh names, see :mod:`.groups`) and their
     ``joint_centres`` (``{BSM joint: (3,) mm}``) to the bone mask ``bone_mask`` ``(ny, nx)`` on
     the DXA grid ``geometry``; ``skin_mask`` (M_S, same grid) keeps the bones inside the
-    body. CPU, one torch thread, deterministic; 3-15 s measured on 2 shared cores for the
-    106 BSM bones on a 2 mm DXA grid (see the module docstring)."""
+    body; ``skin_surface`` (the fitted body's mesh, world LPS mm) is the skin of
+    ``RefineOptions.superficial_depth``. CPU, one torch thread, deterministic; 3-15 s
+    measured on 2 shared cores for the 106 BSM bones on a 2 mm DXA grid (see the module
+    docstring)."""
     import torch
     from scipy import ndimage
     from scipy.spatial import cKDTree
@@ -298,12 +344,7 @@ def refine_skeleton(bones: Sequence[Mesh], joint_centres: Mapping[str, Any], bon
             return terms
 
         def current_meshes(prm: NDArray) -> list[Mesh]:
-            tr = _transforms(prm, pivots, moving)
-            out = []
-            for i, m in enumerate(bones):
-                g = next((g for g in moving if i in members[g]), None)
-                out.append(m if g is None else Mesh(tr[g].apply(m.vertices), m.faces, name=m.name, color=m.color))
-            return out
+            return moved_meshes(bones, _transforms(prm, pivots, moving))
 
         history: list[float] = []
         uncovered: list[float] = []
@@ -365,11 +406,139 @@ def refine_skeleton(bones: Sequence[Mesh], joint_centres: Mapping[str, Any], bon
         assert best is not None
         prm_np, last_terms = best[1], best[2]
     transforms = _transforms(prm_np, pivots, moving)
-    out_bones = current_meshes(prm_np)
+    forearms = forearm_depth(transforms, jc, opts.forearm_depth_weight) if opts.forearm_depth_weight > 0 else {}
+    superficial = (superficial_depth(transforms, bones, skin_surface)
+                   if opts.superficial_depth and skin_surface is not None else {})
+    out_bones = moved_meshes(bones, transforms)
     joints = moved_joints(jc, transforms)
     progress(1.0, "skeleton refined to the bone mask")
     return RefineResult(out_bones, joints, transforms, history, last_terms, rounds, converged,
-                        time.monotonic() - t0, uncovered)
+                        time.monotonic() - t0, uncovered, forearms, superficial)
+
+
+#: superficial bone sites: group stem -> (mesh stem, where on it, skin side, soft-tissue band
+#: (min, max) mm under the skin); "{s}" is the side. The anterior tibial crest (the most
+#: anterior tibia vertex of the middle 40 % of its length), the patella's most anterior
+#: vertex and the olecranon (the ulna's most posterior vertex among its 15 % nearest the
+#: elbow); bands from the usual soft-tissue thickness over them (a few mm to ~1 cm)
+SUPERFICIAL_SITES: dict[str, tuple[str, str, str, tuple[float, float]]] = {
+    "tibia_{s}": ("{s}_tibia", "crest", "anterior", (3.0, 10.0)),
+    "femur_{s}": ("{s}_patella", "front", "anterior", (3.0, 12.0)),
+    "forearm_{s}": ("ulna_{s}v", "olecranon", "posterior", (3.0, 12.0)),
+}
+
+
+def _superficial_site(v: NDArray, where: str, elbow: NDArray | None) -> NDArray[np.float64]:
+    """The site (3,) on a bone's vertices ``v`` (module docstring, :data:`SUPERFICIAL_SITES`)."""
+    if where == "crest":
+        z = v[:, 2]
+        lo, hi = z.min(), z.max()
+        band = np.flatnonzero((z > lo + 0.3 * (hi - lo)) & (z < lo + 0.7 * (hi - lo)))
+        band = band if len(band) else np.arange(len(v))  # a coarse mesh: no vertex mid-shaft
+        return v[band[np.argmin(v[band, 1])]]
+    if where == "front":
+        return v[np.argmin(v[:, 1])]
+    d = np.linalg.norm(v - (v.mean(0) if elbow is None else elbow), axis=1)
+    near = np.flatnonzero(d <= np.quantile(d, 0.15))
+    return v[near[np.argmax(v[near, 1])]]
+
+
+def superficial_depth(transforms: dict[str, GroupTransform], bones: Sequence[Mesh], skin: Mesh,
+                      sites: Mapping[str, tuple[str, str, str, tuple[float, float]]] | None = None
+                      ) -> dict[str, dict[str, float]]:
+    """Move each group with a superficial site (:data:`SUPERFICIAL_SITES`) along A-P so that
+    the site of its bones (``bones``: the unrefined meshes; the site is found on them moved
+    by ``transforms``) lies within its soft-tissue band under ``skin`` (a closed mesh, world
+    LPS mm), measured along the A-P ray through the site to the skin on the site's side (the
+    inside interval of the ray holding the site, or the nearest one). In place: composes an
+    A-P translation into the group's ``post``. Returns ``{group: {"depth_mm", "moved_mm"}}``
+    (depth before the move, + under the skin; the move, + posterior); groups whose site's
+    ray misses the skin are left out."""
+    from ..phantom.voxelize import intervals
+
+    by_name = {m.name: m for m in bones}
+    report: dict[str, dict[str, float]] = {}
+    for s in ("r", "l"):
+        for gk, (mesh_k, where, side, (lo, hi)) in (sites or SUPERFICIAL_SITES).items():
+            g, name = gk.format(s=s), mesh_k.format(s=s)
+            if g not in transforms or name not in by_name:
+                continue
+            t = transforms[g]
+            v = t.apply(np.asarray(by_name[name].vertices, float))
+            elbow = None
+            if where == "olecranon" and f"humerus_{s}v" in by_name:
+                hum = by_name[f"humerus_{s}v"].vertices
+                ht = transforms.get(f"humerus_{s}")
+                hv = ht.apply(np.asarray(hum, float)) if ht is not None else np.asarray(hum, float)
+                elbow = hv[np.argmin(np.linalg.norm(hv - v.mean(0), axis=1))]
+            p = _superficial_site(v, where, elbow)
+            iv = intervals(skin.vertices, skin.faces, [p[0]], [p[2]])
+            if len(iv.y_in) == 0:
+                continue
+            gap = np.maximum(iv.y_in - p[1], 0.0) + np.maximum(p[1] - iv.y_out, 0.0)
+            j = int(np.argmin(gap))
+            depth = float(p[1] - iv.y_in[j]) if side == "anterior" else float(iv.y_out[j] - p[1])
+            move = float(np.clip(depth, lo, hi) - depth)  # + deeper
+            dy = move if side == "anterior" else -move
+            shift = np.eye(4)
+            shift[1, 3] = dy
+            t.post = shift if t.post is None else shift @ t.post
+            report[g] = {"depth_mm": depth, "moved_mm": dy}
+    return report
+
+
+def moved_meshes(bones: Sequence[Mesh], transforms: Mapping[str, GroupTransform]) -> list[Mesh]:
+    """``bones`` (same order and names) with each grouped mesh moved by its group's transform
+    (meshes of no group in ``transforms`` are kept as they are)."""
+    from .groups import group_of
+
+    out = []
+    for m in bones:
+        t = transforms.get(group_of(m.name) or "")
+        out.append(m if t is None else Mesh(t.apply(m.vertices), m.faces, name=m.name, color=m.color))
+    return out
+
+
+def _similarity_about(centre: NDArray, linear: NDArray, to: NDArray | None = None) -> NDArray[np.float64]:
+    """4x4 of ``x -> to + linear (x - centre)`` (``to`` defaults to ``centre``)."""
+    m = np.eye(4)
+    m[:3, :3] = linear
+    m[:3, 3] = (centre if to is None else to) - linear @ centre
+    return m
+
+
+def forearm_depth(transforms: dict[str, GroupTransform], joint_centres: Mapping[str, NDArray],
+                  weight: float = 0.5) -> dict[str, dict[str, float]]:
+    """Turn each refined forearm out of the image plane about its elbow (module docstring),
+    in place: sets ``post`` of ``forearm_{s}`` (a similarity about the refined elbow that
+    keeps the forearm's projection: its elbow -> wrist vector gets the new A-P rise and its
+    in-plane part unchanged) and of ``hand_{s}`` (the same rotation, about the refined wrist,
+    carried to the new wrist). ``joint_centres``: the placed (unrefined) joints ``{joint:
+    (3,) mm}``, whose elbow -> wrist distance is the forearm's 3-D length. Returns per side
+    ``{"rise_mm", "fit_rise_mm", "foreshortening_rise_mm"}`` (anterior positive, mm)."""
+    from ..skeleton.placement import rotation_between
+
+    moved = moved_joints(joint_centres, transforms)
+    report: dict[str, dict[str, float]] = {}
+    for s in ("r", "l"):
+        fg, hg, ek, wk = f"forearm_{s}", f"hand_{s}", f"elbow_{s}", f"radius_hand_{s}"
+        if fg not in transforms or ek not in moved or wk not in moved:
+            continue
+        e, w = moved[ek], moved[wk]
+        d = w - e
+        length = float(np.linalg.norm(np.asarray(joint_centres[wk], float) - np.asarray(joint_centres[ek], float)))
+        proj = float(np.hypot(d[0], d[2]))
+        if proj < 1e-6:
+            continue
+        rise = -float(np.sqrt(max(length ** 2 - proj ** 2, 0.0)))  # -y: anterior, towards the viewer
+        dy = float(d[1] + weight * (min(float(d[1]), rise) - d[1]))
+        new = np.array([d[0], dy, d[2]])
+        r = rotation_between(d, new)
+        transforms[fg].post = _similarity_about(e, float(np.linalg.norm(new) / np.linalg.norm(d)) * r)
+        if hg in transforms:
+            transforms[hg].post = _similarity_about(w, r, e + new)
+        report[s] = {"rise_mm": -dy, "fit_rise_mm": -float(d[1]), "foreshortening_rise_mm": -rise}
+    return report
 
 
 def _transforms(prm: NDArray, pivots: NDArray, moving: Sequence[str]) -> dict[str, GroupTransform]:

@@ -363,13 +363,16 @@ def _distances(rig: Rig, q: NDArray, target: NDArray, correspondence: bool) -> t
 
 def fit_to_mesh(rig: Rig, target: Any, q_init: Any = None, target_joints: Mapping[str, Any] | None = None,
                 options: FitOptions | None = None, progress: Progress | None = None,
-                cancel: CancelToken | None = None, warm: bool = False) -> SkeletonFit:
+                cancel: CancelToken | None = None, warm: bool = False,
+                hold: Sequence[str] = ()) -> SkeletonFit:
     """Fit ``q`` so that the rig's posed skin matches ``target`` (a :class:`Mesh` or
     ``(N, 3)`` points, world LPS mm). ``target_joints``: ``{BSM joint name: (3,) mm}``;
     by default regressed from the target when it has the rig's topology. ``q_init`` (49,)
     starts the fit (default: rest pose moved onto the target); ``warm`` runs only the
-    all-DOF stage (a good ``q_init``, e.g. the previous frame). Raises :class:`InputError`
-    for a malformed target and :class:`~engine.errors.JobCancelled` when cancelled."""
+    all-DOF stage (a good ``q_init``, e.g. the previous frame); ``hold``: coordinates
+    (:data:`COORDS` names) kept at their ``q_init`` values. Raises :class:`InputError`
+    for a malformed target or an unknown held coordinate and
+    :class:`~engine.errors.JobCancelled` when cancelled."""
     opts = options or FitOptions()
     t0 = time.perf_counter()
     v = _target_array(target)
@@ -391,6 +394,10 @@ def fit_to_mesh(rig: Rig, target: Any, q_init: Any = None, target_joints: Mappin
     else:
         it = opts.stage_iterations if lm else opts.lbfgs_stage_iterations
         stages = [("root", ROOT_DOF, it[0], True), ("limbs", LIMB_DOF, it[1], False), ("all", COORDS, it[2], False)]
+    unknown = set(hold) - set(COORDS)
+    if unknown:
+        raise InputError(f"cannot hold unknown skeleton coordinates {sorted(unknown)}")
+    stages = [(name, [c for c in free if c not in hold], iters, trunk) for name, free, iters, trunk in stages]
     report = []
     run = _lm_stage if lm else _run_stage
     from ..body.model import cpu_fit_mode

@@ -8,15 +8,18 @@ one (a DXA pair, a two-frame DICOM, a study folder). The chain (:func:`run_chain
 1. the skin and bone masks M_S, M_B (:func:`engine.segmentation.dxa.dxa_masks`, OSSO's rule);
 2. the body model fitted to M_S (:func:`engine.fitting.dxa.fit_dxa`);
 3. the skeleton placed and posed in the fitted body (the ``skel`` predictor's Intus path:
-   :func:`engine.skeleton.placement.place_skeleton`, learned by default, and the rig fit);
+   :func:`engine.skeleton.placement.place_skeleton`, learned by default, and the rig fit,
+   refitted with the glenohumeral centres held where the scapulae at rest put them:
+   :func:`plugins.skel.predictor.pinned_shoulder_fit`);
 4. with the setting ``refine`` (default on), the bones refined to M_B
    (:func:`engine.osso.refine.refine_skeleton`: per bone group an in-plane rotation,
-   translation and scale; depth kept).
+   translation and scale; depth kept, but for the forearms, which turn out of the image
+   plane by the rise their foreshortening asks for: :func:`engine.osso.refine.forearm_depth`).
 
 Outputs: ``bone_meshes`` (refined, world LPS mm), ``joint_centres`` (``{BSM joint: (3,) mm}``),
 ``label_map`` (the agreement map -- green prediction only, orange bone mask only, white both --
 and the projected skeleton, one label per bone group, both on the DXA grid), ``landmarks_mm``
-(39 bony landmarks, 3-D) and ``landmarks_px`` (their (column, row) on the DXA grid),
+(the 43 bony landmarks, 3-D) and ``landmarks_px`` (their (column, row) on the DXA grid),
 ``metrics`` (:func:`engine.osso.metrics.projection_metrics` of the refined and the unrefined
 skeleton, the body fit's IoU, the refinement's report, times) and, not saved with a study,
 ``skeleton`` + ``q`` (the placed kinematic skeleton and its pose), from which, with the
@@ -116,9 +119,9 @@ def run_chain(dxa: DxaScan, refine: bool = True, skeleton: str = "learned", mode
                   cancel=cancel)
     times["body_fit_s"] = time.monotonic() - t
     t = time.monotonic()
-    skel = SkelPredictor().predict({"fitted_body": fit}, {"skeleton": skeleton, "model": model_path,
-                                                          "model_file": None},
-                                   progress.sub(0.6, 0.7), cancel)
+    skel = SkelPredictor(pin_shoulders=True).predict(
+        {"fitted_body": fit}, {"skeleton": skeleton, "model": model_path, "model_file": None},
+        progress.sub(0.6, 0.7), cancel)
     times["skeleton_s"] = time.monotonic() - t
     bones, joints = skel["bone_meshes"], skel["joint_centres"]
     sp = np.asarray(dxa.geometry.spacing, float)
@@ -129,7 +132,8 @@ def run_chain(dxa: DxaScan, refine: bool = True, skeleton: str = "learned", mode
     refined_bones, refined_joints = bones, joints
     if refine:
         t = time.monotonic()
-        r = refine_skeleton(bones, joints, mb, dxa.geometry, ms, refine_options, progress.sub(0.7, 0.95), cancel)
+        r = refine_skeleton(bones, joints, mb, dxa.geometry, ms, refine_options, progress.sub(0.7, 0.95), cancel,
+                            skin_surface=fit.mesh())
         times["refine_s"] = time.monotonic() - t
         refined_bones, refined_joints, report = r.bones, r.joint_centres, r.metrics()
     proj = projection_labelmap(refined_bones, dxa.geometry, shape)

@@ -184,9 +184,13 @@ class SkelPredictor:
     outputs = ("bone_meshes", "joint_centres", "pose")
     settings = (MODEL_FILE, SKELETON, LEARNED_MODEL)
 
-    def __init__(self, options: Any = None, published_model: str | Path | None = None) -> None:
+    def __init__(self, options: Any = None, published_model: str | Path | None = None,
+                 pin_shoulders: bool = False) -> None:
         self.options = options
         self.published_model = published_model
+        #: refit with the glenohumeral centres held where the scapulae at rest put them
+        #: (:func:`pinned_shoulder_fit`; the OSSO chain sets it)
+        self.pin_shoulders = pin_shoulders
         self._rigs: dict[tuple, Any] = {}
         self._published: Any = None
 
@@ -289,6 +293,8 @@ class SkelPredictor:
             local = (verts - c) @ a + c
             progress(0.3, "fitting the skeleton pose")
             fit = fit_to_mesh(rig, local, progress=progress.sub(0.3, 0.95), cancel=cancel)
+            if self.pin_shoulders and len(local) == rig.n_vertices:
+                fit = pinned_shoulder_fit(rig, local, fit.q, cancel)
         world = rig.skeleton.world
         t_new = a @ (world.translation_mm - c) + c
         placed = dataclasses.replace(rig.skeleton, world=type(world)(a @ world.rotation, t_new, world.scale))
@@ -299,6 +305,35 @@ class SkelPredictor:
         progress(1.0, f"skeleton fitted: mean distance {fit.mean_mm:.1f} mm")
         return {"bone_meshes": bones, "joint_centres": joints, "pose": fit.pose, "q": fit.q,
                 "skeleton": placed, "skin": skin, "metrics": {**fit.metrics(), "ik_residual_mm": rig.skeleton.ik_residual_mm}}
+
+
+#: coordinates :func:`pinned_shoulder_fit` holds at the rig's rest values besides the
+#: scapulae's: the forearms' pronation-supination, which a silhouette does not show (the body
+#: fit's arm twist is an artefact of its reference pose; the rig fit turned it into 20-70
+#: degrees of pronation against a humerus turned the other way on posed DXA phantoms)
+PINNED_AT_REST = ("pro_sup_r", "pro_sup_l")
+
+
+def pinned_shoulder_fit(rig: Any, target: NDArray, q: NDArray, cancel: CancelToken | None = None,
+                        at_rest: tuple[str, ...] = PINNED_AT_REST) -> Any:
+    """The rig fit :func:`engine.skeleton.fit.fit_to_mesh` again, warm from ``q`` (49,) with
+    the scapula coordinates back at the rig's rest values, the glenohumeral centres
+    (``acromial_r/l``) as joint targets where that pose puts them (with the pose-robust
+    regressed joints of ``target``, (N, 3) mm of the rig's topology, in the rig's frame) and
+    the coordinates ``at_rest`` held at their rest values. The vertex fit alone slides the
+    scapulae with an arm moved away from the trunk: on posed DXA phantoms it protracted them
+    ~17 degrees, the acromia 40-50 mm anterior of the truth (the phantom's own placement
+    holds the same centres, :func:`engine.phantom.bones.skeleton_bones_in_body`). The
+    scapulae stay free to turn (an arm raised far turns its scapula upward: holding them at
+    rest cost 4 mm of the vertex fit on an Anny body with the arms raised 35 degrees)."""
+    from intus.engine.skeleton.fit import COORDS, fit_to_mesh, regressed_joints
+
+    idx = [i for i, c in enumerate(COORDS) if c.startswith("scapula_") or c in at_rest]
+    q0 = np.array(q, float)
+    q0[idx] = rig.q_rest[idx]
+    held = rig.skeleton.joint_centres_mm(q0)
+    targets = {**regressed_joints(rig, target), **{k: held[k] for k in ("acromial_r", "acromial_l") if k in held}}
+    return fit_to_mesh(rig, target, q_init=q0, target_joints=targets, warm=True, cancel=cancel, hold=at_rest)
 
 
 def body_surface(body: FittedBody, model: Any = None) -> tuple[NDArray[np.float64], NDArray[np.int64] | None]:

@@ -96,3 +96,104 @@ def test_the_refinement_with_stitches_keeps_a_consistent_skeleton_together(phant
     drift = {k: inplane_mm(r.bones, bones, members[k]) for k in members if not k.startswith("hand")}
     assert np.median(list(drift.values())) < 2.0, drift
     assert skeleton_metrics(r.bones, mb, geom)["intersection_ratio"] >= 99.0
+
+
+def _box(centre, half, name):
+    """An axis-aligned box mesh (world LPS mm) of half-sizes ``half`` about ``centre``."""
+    c, h = np.asarray(centre, float), np.asarray(half, float)
+    v = np.array([[x, y, z] for z in (-1, 1) for y in (-1, 1) for x in (-1, 1)], float) * h + c
+    f = np.array([[0, 2, 1], [1, 2, 3], [4, 5, 6], [5, 7, 6], [0, 1, 4], [1, 5, 4],
+                  [2, 6, 3], [3, 6, 7], [0, 4, 2], [2, 4, 6], [1, 3, 5], [3, 7, 5]])
+    return Mesh(v, f, name=name)
+
+
+@pytest.mark.parametrize("phi_deg", [20.0, 35.0])
+def test_a_foreshortened_forearm_turns_out_of_the_plane_by_the_rise_its_length_asks_for(phi_deg):
+    """A right forearm of 3-D length 250 mm placed in the coronal plane, whose refined image
+    is foreshortened to 250 cos(phi) (the in-plane scale about the elbow): the forearm
+    depth step lifts the wrist 250 sin(phi) in front of the elbow (weight 1; half of it with
+    weight 0.5), keeps the forearm's projection and carries the hand rigidly with the wrist."""
+    from intus.engine.osso.kinematic import _similarity_world, group_transforms_from_dicts
+    from intus.engine.osso.refine import forearm_depth, moved_meshes
+
+    e0, w0 = np.array([-200.0, 10.0, 1000.0]), np.array([-200.0, 10.0, 750.0])
+    joints = {"elbow_r": e0, "radius_hand_r": w0}
+    bones = [_box([-195.0, 10.0, 875.0], [6.0, 8.0, 120.0], "ulna_rv"),
+             _box([-210.0, 10.0, 880.0], [5.0, 7.0, 115.0], "radius_rv"),
+             _box([-200.0, 10.0, 710.0], [25.0, 10.0, 35.0], "capitate_rvs")]
+    phi = np.radians(phi_deg)
+    k = float(np.cos(phi))
+    for weight in (1.0, 0.5):
+        # the refined (in-plane) forearm: scaled by cos(phi) about the elbow; the hand follows the wrist
+        fore = GroupTransform(0.0, np.array([0.0, 0.0]), float(np.log(k)), e0.copy())
+        hand = GroupTransform(0.0, np.array([0.0, (1.0 - k) * 250.0]), 0.0, w0.copy())
+        tr = {"forearm_r": fore, "hand_r": hand}
+        before = moved_meshes(bones, tr)
+        report = forearm_depth(tr, joints, weight)["r"]
+        after = moved_meshes(bones, tr)
+        rise = weight * 250.0 * np.sin(phi)
+        assert report["foreshortening_rise_mm"] == pytest.approx(250.0 * np.sin(phi), abs=1e-6)
+        assert report["fit_rise_mm"] == pytest.approx(0.0, abs=1e-9)
+        assert report["rise_mm"] == pytest.approx(rise, abs=1e-6)
+        wrist = tr["forearm_r"].apply(w0[None])[0]
+        assert wrist[1] == pytest.approx(e0[1] - rise, abs=1e-6)  # anterior (-y) of the elbow
+        assert np.allclose(wrist[[0, 2]], [-200.0, 1000.0 - 250.0 * k], atol=1e-6)  # projection kept
+        assert np.allclose(tr["forearm_r"].apply(e0[None])[0], e0, atol=1e-9)  # about the elbow
+        # the forearm's axis keeps its image; the hand keeps its shape and lands on the wrist
+        axis = e0 + np.linspace(0.0, 1.0, 5)[:, None] * (w0 - e0)
+        a0 = GroupTransform(0.0, np.zeros(2), float(np.log(k)), e0.copy()).apply(axis)
+        assert np.allclose(tr["forearm_r"].apply(axis)[:, [0, 2]], a0[:, [0, 2]], atol=1e-6)
+        h0, h1 = before[2].vertices, after[2].vertices
+        d0 = np.linalg.norm(h0[:, None] - h0[None], axis=-1)
+        assert np.allclose(np.linalg.norm(h1[:, None] - h1[None], axis=-1), d0, atol=1e-6)
+        assert np.allclose(tr["hand_r"].apply(w0[None])[0], wrist, atol=1e-6)
+        # the transforms' dict form (a prediction's metrics) and the export's 4x4 carry the turn
+        back = group_transforms_from_dicts({g: t.to_dict() for g, t in tr.items()})
+        pts = np.concatenate([m.vertices for m in bones])
+        for g, t in tr.items():
+            assert np.allclose(back[g].apply(pts), t.apply(pts), atol=1e-9)
+            m4 = _similarity_world(t)
+            assert np.allclose(pts @ m4[:3, :3].T + m4[:3, 3], t.apply(pts), atol=1e-9)
+
+
+def test_a_forearm_the_body_fit_already_lifted_more_keeps_its_rise_and_an_unshortened_one_stays():
+    """The foreshortening only ever asks for more rise: a forearm shown at its full length
+    keeps the body fit's rise, and so does one the fit lifted beyond what its image asks."""
+    from intus.engine.osso.refine import forearm_depth
+
+    e0 = np.array([-200.0, 10.0, 1000.0])
+    for lifted_mm, scale in ((0.0, 1.0), (100.0, 1.05)):
+        w0 = e0 + np.array([0.0, -lifted_mm, -np.sqrt(250.0 ** 2 - lifted_mm ** 2)])
+        # the hand moved as the forearm (the wrist is a stitch: the mean of the two groups' images)
+        tr = {g: GroupTransform(0.0, np.zeros(2), float(np.log(scale)), e0.copy()) for g in ("forearm_r", "hand_r")}
+        rep = forearm_depth(tr, {"elbow_r": e0, "radius_hand_r": w0}, 0.5)["r"]
+        assert rep["rise_mm"] == pytest.approx(lifted_mm * scale, abs=1e-6)
+        assert rep["foreshortening_rise_mm"] <= rep["fit_rise_mm"] + 1e-6
+
+
+def test_superficial_bones_move_into_their_soft_tissue_band_under_the_skin():
+    """A shin (a box of skin, y -50..50 mm) with a tibia poking 5 mm out in front and one
+    lying 20 mm deep, and an arm whose ulna's olecranon sits 1 mm under the posterior skin:
+    each group moves along A-P exactly into its band (tibia 3-10 mm, olecranon 3-12 mm),
+    only along A-P; a site already in its band stays."""
+    from intus.engine.osso.refine import SUPERFICIAL_SITES, moved_meshes, superficial_depth
+
+    skin = _box([0.0, 0.0, 400.0], [400.0, 50.0, 400.0], "skin")
+    (lo_t, hi_t), (lo_o, hi_o) = SUPERFICIAL_SITES["tibia_{s}"][3], SUPERFICIAL_SITES["forearm_{s}"][3]
+    for front, want in ((-55.0, -50.0 + lo_t), (-30.0, -50.0 + hi_t), (-45.0, -45.0)):
+        tibia = _box([-100.0, front + 15.0, 300.0], [12.0, 15.0, 180.0], "r_tibia")
+        tr = {"tibia_r": GroupTransform(0.0, np.zeros(2), 0.0, np.array([-100.0, 0.0, 300.0]))}
+        rep = superficial_depth(tr, [tibia], skin)
+        moved = moved_meshes([tibia], tr)[0].vertices
+        assert moved[:, 1].min() == pytest.approx(want, abs=1e-6)
+        assert rep["tibia_r"]["depth_mm"] == pytest.approx(front + 50.0, abs=1e-6)
+        assert np.allclose(moved[:, [0, 2]], tibia.vertices[:, [0, 2]])
+    # the olecranon: the ulna's most posterior point near the elbow, on the table side (+y)
+    humerus = _box([200.0, 20.0, 650.0], [15.0, 15.0, 140.0], "humerus_rv")
+    ulna = _box([200.0, 34.0, 380.0], [10.0, 15.0, 120.0], "ulna_rv")  # back at y 49: 1 mm deep
+    tr = {"forearm_r": GroupTransform(0.0, np.zeros(2), 0.0, np.array([200.0, 34.0, 380.0]))}
+    rep = superficial_depth(tr, [humerus, ulna], skin)
+    assert rep["forearm_r"]["depth_mm"] == pytest.approx(1.0, abs=1e-6)
+    assert rep["forearm_r"]["moved_mm"] == pytest.approx(-(lo_o - 1.0), abs=1e-6)  # anterior, deeper
+    assert moved_meshes([ulna], tr)[0].vertices[:, 1].max() == pytest.approx(50.0 - lo_o, abs=1e-6)
+    assert "humerus_r" not in rep

@@ -40,7 +40,9 @@ def test_intus_predict_osso_writes_bones_joints_landmarks_projection_agreement_m
     assert {p.stem for p in plys} >= {"r_femur", "l_tibia", "hat_skull", "sacrum"}
     joints = read_points(out / "joints.json")
     assert {"hip_r", "walker_knee_l", "elbow_r", "head_spine"} <= set(joints)
-    assert len(read_points(out / "landmarks.json")) == 39
+    from intus.engine.skeleton.bony import load_bony_landmarks
+
+    assert len(read_points(out / "landmarks.json")) == len(load_bony_landmarks())  # every bony landmark
     lm2 = json.loads((out / "landmarks_2d.json").read_text())["landmarks"]
     skull = lm2["skull_top"]
     assert 0 <= skull[0] < nx and 0 <= skull[1] < ny * 0.25  # the skull's top near the image's top

@@ -117,14 +117,20 @@ def test_a_trained_learned_skeleton_is_chosen_by_the_model_setting(anny, posed, 
     from dataclasses import replace
 
     from intus.engine.errors import IntusError
-    from intus.engine.skeleton.learned import VECTOR, learned_model
+    from intus.engine.skeleton.learned import TARGETS, VECTOR, learned_model
     from intus.plugins.skel.predictor import LEARNED_MODEL
 
     shipped = learned_model()
     d = np.zeros(len(VECTOR))
-    d[VECTOR.index("log_forearm")] = np.log(1.1)  # shift the prediction and its PCA centre alike: no clipping
+    d[VECTOR.index("log_forearm")] = np.log(1.1)  # shift the vectors' PCA centre with it: no clipping
+    f = np.ones(len(TARGETS))
+    f[TARGETS.index("forearm")] = 1.1  # the predicted forearm 10 % longer, with the body's measurements or not
+
+    def longer_forearm(m):
+        return replace(m, coef=m.coef * f, intercept=m.intercept * f, v_mean=m.v_mean + d)
+
     path = tmp_path / "learned_skeleton.npz"
-    replace(shipped, intercept=shipped.intercept + d, v_mean=shipped.v_mean + d).save(path)
+    replace(longer_forearm(shipped), surface=longer_forearm(shipped.surface)).save(path)
     assert LEARNED_MODEL.validate(path) is None
     pose, verts = posed
     body = {"model": "anny", "shape": SHAPE, "vertices": verts}
