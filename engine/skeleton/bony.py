@@ -14,7 +14,10 @@ left-side rules mirror the lateral direction) with :func:`build_bony_landmarks`:
 Surface landmarks (``kind = "surface"``) are single extreme vertices; the third metacarpal
 head (``MCP3``, ``kind = "centre"``) is the mean of its distal vertex patch. ``ansur`` names
 the ANSUR II landmark a point stands for (e.g. the lateral malleolus is the fibula's distal
-lateral tip, ANSUR's *lateral malleolus*).
+lateral tip, ANSUR's *lateral malleolus*). Heights and breadths take different points where
+ANSUR's do: the iliocristale (iliocristale height) is the crest's top midway between the ASIS
+and the PSIS, the bicristale (bicristal breadth) the crest's lateral extreme; the calcaneus'
+plantar point (``calcaneus_bottom``) rests on the heel pad.
 """
 from __future__ import annotations
 
@@ -56,7 +59,8 @@ class BonyLandmark:
 SIDED = {
     "ASIS": ("anterior superior iliac spine", "", "anterior"),
     "PSIS": ("posterior superior iliac spine", "", "posterior"),
-    "iliocristale": ("iliocristale", "", "lateral"),
+    "iliocristale": ("iliocristale", "", "superior"),
+    "bicristale": ("bicristal breadth point (lateral iliac crest)", "", "lateral"),
     "trochanter": ("greater trochanter (lateral)", "proximal", "lateral"),
     "trochanterion": ("trochanterion", "proximal", "superior"),
     "femoral_epicondyle_lat": ("lateral femoral epicondyle", "distal", "lateral"),
@@ -65,6 +69,7 @@ SIDED = {
     "malleolus_lat": ("lateral malleolus", "distal", "lateral"),
     "malleolus_med": ("medial malleolus", "distal", "medial"),
     "heel": ("pternion", "", "posterior"),
+    "calcaneus_bottom": ("calcaneal tuberosity, plantar (on the heel pad)", "", "inferior"),
     "toe": ("acropodion", "", "anterior"),
     "acromion": ("acromion", "", "lateral"),
     "humeral_epicondyle_lat": ("lateral humeral epicondyle", "distal", "lateral"),
@@ -93,6 +98,9 @@ def build_bony_landmarks(bsm: Any = None) -> list[BonyLandmark]:
         vs = tuple(int(i) for i in np.sort(np.atleast_1d(idx)))
         out.append(BonyLandmark(name, mesh, vs, tuple([1.0 / len(vs)] * len(vs)), kind, end, side, ansur, rule))
 
+    def out_index(name: str) -> int:
+        return next(lm.vertices[0] for lm in out if lm.name == name)
+
     def pick(mesh: str, mask: NDArray, score: NDArray) -> int:
         cand = np.flatnonzero(mask)
         return int(cand[np.argmax(score[cand])])
@@ -103,7 +111,14 @@ def build_bony_landmarks(bsm: Any = None) -> list[BonyLandmark]:
         up = pel[:, 1] > 0.94
         put(f"ASIS_{s}", f"{s}_pelvis", pick("", up, pel[:, 0]), "most anterior pelvis vertex above y 0.94 m")
         put(f"PSIS_{s}", f"{s}_pelvis", pick("", up, -pel[:, 0]), "most posterior pelvis vertex above y 0.94 m")
-        put(f"iliocristale_{s}", f"{s}_pelvis", pick("", np.ones(len(pel), bool), sg * pel[:, 2]),
+        # ANSUR's iliocristale is the crest's highest point in the mid-axillary line (about
+        # midway between the ASIS and the PSIS, over the hip); its bicristal breadth is taken
+        # across the crests' lateral extremes: two points (the most lateral vertex lies ~60 mm
+        # lower, near the ASIS: as the height landmark it put the crests 50 mm low)
+        mid_ap = 0.5 * (pel[out_index(f"ASIS_{s}"), 0] + pel[out_index(f"PSIS_{s}"), 0])
+        put(f"iliocristale_{s}", f"{s}_pelvis", pick("", np.abs(pel[:, 0] - mid_ap) < 0.025, pel[:, 1]),
+            "highest pelvis vertex within 25 mm (A-P) of midway between the ASIS and the PSIS (iliac crest)")
+        put(f"bicristale_{s}", f"{s}_pelvis", pick("", np.ones(len(pel), bool), sg * pel[:, 2]),
             "most lateral pelvis vertex (iliac crest)")
         fem = posed[f"{s}_femur"]
         prox = fem[:, 1] > 0.78
@@ -123,12 +138,18 @@ def build_bony_landmarks(bsm: Any = None) -> list[BonyLandmark]:
         put(f"tibiale_{s}", f"{s}_tibia", pick("", band, tib[:, 1]),
             "highest vertex of the medial tibial condyle's rim (within 10 mm of the medial extreme)")
         fib = posed[f"{s}_fibula"]
-        put(f"malleolus_lat_{s}", f"{s}_fibula", pick("", fib[:, 1] < 0.15, sg * fib[:, 2]),
-            "most lateral distal fibula vertex (y < 0.15 m)")
+        # the malleolus is the fibula below the ankle joint line (the talar dome): the distal
+        # fibula's most lateral vertex overall lay above it on the shaft's flare (73 mm up on
+        # the generic bone), 7 mm higher than the malleolus' own lateral extreme
+        dome = float(posed[f"{s}_talus"][:, 1].max())
+        put(f"malleolus_lat_{s}", f"{s}_fibula", pick("", fib[:, 1] < dome, sg * fib[:, 2]),
+            "most lateral fibula vertex below the top of the talus (lateral malleolus)")
         put(f"malleolus_med_{s}", f"{s}_tibia", pick("", tib[:, 1] < 0.15, -sg * tib[:, 2]),
             "most medial distal tibia vertex (y < 0.15 m)")
         foot = posed[f"{s}_foot"]
         put(f"heel_{s}", f"{s}_foot", pick("", np.ones(len(foot), bool), -foot[:, 0]), "most posterior calcaneus vertex")
+        put(f"calcaneus_bottom_{s}", f"{s}_foot", pick("", foot[:, 0] < foot[:, 0].min() + 0.05, -foot[:, 1]),
+            "lowest vertex of the calcaneus' posterior 50 mm (its tuberosity, on the heel pad)")
         toes = posed[f"{s}_bofoot"]
         put(f"toe_{s}", f"{s}_bofoot", pick("", np.ones(len(toes), bool), toes[:, 0]), "most anterior toe vertex")
         sc = posed[f"scapula_{s}"]

@@ -60,7 +60,7 @@ from numpy.typing import NDArray
 
 from ..errors import InputError, ModelError
 from ..paths import resources_dir
-from .shape import HEIGHTS, QUANTITIES, SHIFTS, bony_heights_mm, measure_bony, stretch_skeleton
+from .shape import HEIGHTS, QUANTITIES, SHIFTS, ansur_points, bony_heights_mm, measure_bony, stretch_skeleton
 
 #: components of the skeleton shape vector: log factors of :data:`QUANTITIES`, then the
 #: vertical shifts of :data:`SHIFTS` (units of :data:`SHIFT_UNIT_MM`)
@@ -107,8 +107,9 @@ CORE = tuple(f"body_{k}" for k in BODY) + ("female",) + tuple(f"female_x_body_{k
 def measurements(skeleton: Any, floor_mm: float | None = None) -> NDArray[np.float64]:
     """The skeleton's bony measurements (mm) in :data:`TARGETS` order: the lengths and
     breadths of :meth:`SubjectSkeleton.measurements_mm`, then the bony heights above
-    ``floor_mm`` (default ``skeleton.floor_mm``; NaN when neither is known)."""
-    p = skeleton.bony_points()
+    ``floor_mm`` (default ``skeleton.floor_mm``; NaN when neither is known), all in ANSUR's
+    standing posture (:func:`engine.skeleton.shape.ansur_points` of the rest pose)."""
+    p = ansur_points(skeleton, _rest_frames(skeleton))
     m = measure_bony(p)
     floor = floor_mm if floor_mm is not None else getattr(skeleton, "floor_mm", None)
     h = [np.nan] * len(HEIGHTS) if floor is None else list(bony_heights_mm(skeleton, float(floor), p).values())
@@ -124,7 +125,7 @@ def apply_vector(skeleton: Any, v: Any, meshes: bool = True) -> Any:
     if v.shape != (len(VECTOR),):
         raise InputError(f"a skeleton shape vector has {len(VECTOR)} components, not {v.size}")
     frames = _rest_frames(skeleton)
-    m0 = measure_bony(frames[2])
+    m0 = measure_bony(ansur_points(skeleton, frames))
     return stretch_skeleton(skeleton, {q: float(m0[q] * np.expm1(x)) for q, x in zip(QUANTITIES, v[:N_LOG])}, meshes,
                             {k: float(SHIFT_UNIT_MM * x) for k, x in zip(SHIFTS, v[N_LOG:])}, frames)
 

@@ -18,7 +18,10 @@ Two steps, both for one body shape in its rest pose (vertices in world LPS mm):
      the humeral epicondyles and the radial and ulnar styloids (ISB: Wu et al. 2002 for the
      lower limb, Wu et al. 2005, J Biomech 38:981, for the upper limb). Skin over both
      landmarks of a pair is thin and roughly symmetric, so the midpoint needs no
-     soft-tissue correction.
+     soft-tissue correction. The ankle's height is the BSM's: its talocrural centre lies in
+     the talus, ~12 mm below its lateral malleolus (scaled with the foot), not at the
+     intermalleolar point, so the ankle is put that far below the skin lateral malleolus
+     (ANSUR's landmark), across and along the foot at the intermalleolar point.
    * **Lumbosacral joint (L5/S1)**: the generic model's L5/S1 point in its own ISB pelvis
      frame, scaled by the subject's PD (x) and PW (y, z) -- the scaled-generic-model method
      of OpenSim's Scale tool (Delp et al. 2007, IEEE TBME 54:1940) applied in the ISB frame.
@@ -34,7 +37,10 @@ Two steps, both for one body shape in its rest pose (vertices in world LPS mm):
    * **T12/L1 and C1 (head)**: the BSM points in the sagittal frames of L5/S1 -> C7/T1 and
      C7/T1 -> top of the skull (the skin vertex 6 mm lower, assumed scalp), normalised.
    * **Subtalar joint**: the generic model's offset from the ankle centre in the foot frame
-     (heel -> toe), scaled by foot length. **MTP**: midpoint of the first and fifth
+     (heel -> toe), scaled by foot length along and across the foot and by the foot's height
+     vertically (the ankle above the calcaneus on a loaded heel pad of 12 mm, assumed, when
+     the body's floor is known; :func:`bone_scales` gives the talus, calcaneus and toes the
+     same vertical scale). **MTP**: midpoint of the first and fifth
      metatarsal heads. **Hand end**: the third metacarpophalangeal joint.
 
    Thicknesses marked "assumed" are Intus' choices, not published values
@@ -91,7 +97,7 @@ from .kinematics import (CompiledTree, ConstantCurvatureJoint, EllipsoidJoint, J
                          SpatialJoint, fk)
 from .landmarks import LandmarkSet
 from .lm import LMResult, levenberg_marquardt, torch_threads
-from .shape import measure_bony
+from .shape import ansur_points, measure_bony
 
 #: soft-tissue thickness (mm) between a skin landmark and the bone under it; see the module docstring
 SOFT_TISSUE_MM: dict[str, float] = {
@@ -99,6 +105,9 @@ SOFT_TISSUE_MM: dict[str, float] = {
     "iliocristale": 15.0, "trochanter": 25.0, "acromion": 8.0,   # assumed
     "femoral_epicondyle": 6.0, "humeral_epicondyle": 4.0, "styloid": 3.0, "malleolus": 3.0,  # assumed
     "C7": 5.0, "suprasternale": 5.0, "vertex": 6.0, "heel": 15.0, "toe": 5.0,  # assumed
+    # the loaded plantar heel pad under the calcaneal tuberosity, standing (assumed: unloaded
+    # pads measure ~15-20 mm and compress to about two thirds under body weight)
+    "heel_pad": 12.0,
 }
 SIDES = (("r", "R"), ("l", "L"))  # (BSM suffix, landmark suffix)
 #: regressed joint centres (BSM joint names, plus the L5/S1 point and the hand end)
@@ -260,10 +269,12 @@ def _uncoords(c: NDArray, a: NDArray, b: NDArray, lateral: NDArray) -> NDArray:
 
 
 def joint_centres(landmarks_mm: Mapping[str, Any], generic: GenericSkeleton | None = None,
-                  translation_mm: Any = (0.0, 0.0, 0.0)) -> JointCentres:
+                  translation_mm: Any = (0.0, 0.0, 0.0), floor_mm: float | None = None) -> JointCentres:
     """Joint centres from skin landmarks ``{name: (3,) world LPS mm}`` (see the module
     docstring for each method). ``translation_mm`` is the world position of the model-frame
-    origin (the skeleton's placement)."""
+    origin (the skeleton's placement); ``floor_mm`` the body's floor (world z, mm: its lowest
+    vertex), which sets the feet's height scale (the calcaneus on the heel pad,
+    ``breadths["foot_height_r"]`` / ``"_l"``); without it the feet scale uniformly."""
     g = generic or generic_skeleton()
     lm = {k: lps_to_opensim(np.asarray(v, float), translation_mm) for k, v in landmarks_mm.items()}
     t = {k: v / MODEL_TO_MM for k, v in SOFT_TISSUE_MM.items()}
@@ -294,13 +305,24 @@ def joint_centres(landmarks_mm: Mapping[str, Any], generic: GenericSkeleton | No
     lateral = r_p[:, 2]  # subject's right
     for s, S in SIDES:
         joints[f"walker_knee_{s}"] = 0.5 * (lm[f"femoral_epicondyle_lat.{S}"] + lm[f"femoral_epicondyle_med.{S}"])
-        joints[f"ankle_{s}"] = 0.5 * (lm[f"malleolus_lat.{S}"] + lm[f"malleolus_med.{S}"])
+        bony[f"heel_{s}"] = lm[f"heel.{S}"] + t["heel"] * _unit(lm[f"toe.{S}"] - lm[f"heel.{S}"])
+        bony[f"toe_{s}"] = lm[f"toe.{S}"] - t["toe"] * _unit(lm[f"toe.{S}"] - lm[f"heel.{S}"])
+        # ankle: ISB's intermalleolar point across and along the foot; its height from the
+        # lateral malleolus (ANSUR's landmark) by the generic joint's offset below the bony one
+        # (~12 mm), scaled as the foot (heel -> toe length) -- the BSM's talocrural centre lies
+        # in the talus, below its malleoli, not between them (at the intermalleolar point the
+        # tibia and fibula stood ~15 mm high and the lateral malleolus ~30 mm above ANSUR's)
+        ml, mm_ = lm[f"malleolus_lat.{S}"], lm[f"malleolus_med.{S}"]
+        g_ml = g.rest[f"malleolus_lat_{s}"]
+        s_len = float(np.linalg.norm(bony[f"toe_{s}"] - bony[f"heel_{s}"])
+                      / np.linalg.norm(g.rest[f"toe_{s}"] - g.rest[f"heel_{s}"]))
+        im = 0.5 * (ml + mm_)
+        joints[f"ankle_{s}"] = im + up * (float(ml @ up) + _clamp(s_len) * float((g.joints[f"ankle_{s}"] - g_ml) @ up)
+                                          - float(im @ up))
         joints[f"elbow_{s}"] = 0.5 * (lm[f"humeral_epicondyle_lat.{S}"] + lm[f"humeral_epicondyle_med.{S}"])
         joints[f"radius_hand_{s}"] = 0.5 * (lm[f"radial_styloid.{S}"] + lm[f"ulnar_styloid.{S}"])
         joints[f"mtp_{s}"] = 0.5 * (lm[f"MT1.{S}"] + lm[f"MT5.{S}"])
         joints[f"hand_end_{s}"] = lm[f"MCP3.{S}"]
-        bony[f"heel_{s}"] = lm[f"heel.{S}"] + t["heel"] * _unit(lm[f"toe.{S}"] - lm[f"heel.{S}"])
-        bony[f"toe_{s}"] = lm[f"toe.{S}"] - t["toe"] * _unit(lm[f"toe.{S}"] - lm[f"heel.{S}"])
     # trunk frame: z between the acromions (right), y up
     trunk = _frame(0.5 * (lm["acromion.R"] + lm["acromion.L"]), np.cross(up, lm["acromion.R"] - lm["acromion.L"]),
                    lm["acromion.R"] - lm["acromion.L"])
@@ -328,12 +350,21 @@ def joint_centres(landmarks_mm: Mapping[str, Any], generic: GenericSkeleton | No
     bony["skull_top"] = lm["vertex"] - t["vertex"] * up
     c = _coords(g.joints["head_spine"], g.joints["thorax_spine"], g.rest["skull_top"], np.array([0, 0, 1.0]))
     joints["head_spine"] = _uncoords(c, joints["thorax_spine"], bony["skull_top"], lateral)
-    # subtalar: generic offset from the ankle in the foot frame (heel -> toe), scaled by foot length
+    # subtalar: generic offset from the ankle in the foot frame (heel -> toe), scaled by foot
+    # length along and across the foot and by the foot's height (ankle above the calcaneus on
+    # its heel pad, when the floor is known) vertically
+    floor_y = None if floor_mm is None else float(lps_to_opensim(np.array([0.0, 0.0, floor_mm]), translation_mm) @ up)
+    foot_h: dict[str, float] = {}
     for s, _ in SIDES:
         gh, gt = g.rest[f"heel_{s}"], g.rest[f"toe_{s}"]
         c = _coords(g.joints[f"subtalar_{s}"], gh, gt, np.array([0, 0, 1.0]))
         off = _coords(g.joints[f"ankle_{s}"], gh, gt, np.array([0, 0, 1.0]))
-        a = _uncoords(c, bony[f"heel_{s}"], bony[f"toe_{s}"], lateral) - _uncoords(off, bony[f"heel_{s}"], bony[f"toe_{s}"], lateral)
+        dc = c - off
+        if floor_y is not None:
+            foot_h[f"foot_height_{s}"] = float(joints[f"ankle_{s}"] @ up) - floor_y - t["heel_pad"]
+            s_len = float(np.linalg.norm(bony[f"toe_{s}"] - bony[f"heel_{s}"]) / np.linalg.norm(gt - gh))
+            dc[1] *= _foot_height_scale(g, s, foot_h[f"foot_height_{s}"]) / s_len
+        a = _uncoords(dc, bony[f"heel_{s}"], bony[f"toe_{s}"], lateral) - bony[f"heel_{s}"]
         joints[f"subtalar_{s}"] = joints[f"ankle_{s}"] + a
     # skeletal breadths (skin minus soft tissue on both sides)
     def br(a: str, b: str, tissue: str) -> float:
@@ -341,7 +372,7 @@ def joint_centres(landmarks_mm: Mapping[str, Any], generic: GenericSkeleton | No
     breadths = {
         "pelvis_width": pw, "pelvis_depth": pd, "biacromial": biacromial,
         "bicristal": br("iliocristale.R", "iliocristale.L", "iliocristale"),
-        "bitrochanteric": br("trochanter.R", "trochanter.L", "trochanter"),
+        "bitrochanteric": br("trochanter.R", "trochanter.L", "trochanter"), **foot_h,
     }
     axes: dict[str, NDArray] = {}
     for s, S in SIDES:
@@ -471,12 +502,22 @@ class SubjectSkeleton:
         """ANSUR-style bony measurements of the skeleton (mm), heights along +Y (up):
         femur = trochanterion - lateral femoral epicondyle height, tibia = tibiale - lateral
         malleolus height, humerus = acromion-radiale, forearm = radiale-stylion, bi-acromial
-        and bicristal breadth (right side for the limbs)."""
+        and bicristal breadth (right side for the limbs). Default: in ANSUR's standing posture
+        (heels together, :func:`engine.skeleton.shape.ansur_points`) from the rest pose;
+        ``q``: at that pose as it is."""
+        if q is None:
+            return measure_bony(ansur_points(self, self.rest_frames()))
         return measure_bony(self.bony_points(q))
 
 
 def _clamp(x: float) -> float:
     return float(np.clip(x, *_SCALE_RANGE))
+
+
+def _foot_height_scale(g: GenericSkeleton, side: str, height: float) -> float:
+    """The feet's vertical scale: ``height`` (m; the ankle centre above the calcaneus on its heel
+    pad) over the generic ankle centre's height above its lowest calcaneal vertex (model +Y)."""
+    return _clamp(height / float(g.joints[f"ankle_{side}"][1] - g.rest[f"calcaneus_bottom_{side}"][1]))
 
 
 def thorax_scale(g: GenericSkeleton, c7_skin: NDArray, ij_skin: NDArray, lumbar_spine: NDArray,
@@ -509,7 +550,7 @@ def bone_scales(jc: JointCentres, g: GenericSkeleton) -> dict[str, NDArray[np.fl
     out: dict[str, NDArray] = {}
     g_pd = float(np.linalg.norm(0.5 * (gr["ASIS_r"] + gr["ASIS_l"]) - 0.5 * (gr["PSIS_r"] + gr["PSIS_l"])))
     sx = _clamp(b["pelvis_depth"] / g_pd)
-    sz = _clamp(b["bicristal"] / dist(gr["iliocristale_r"], gr["iliocristale_l"]))
+    sz = _clamp(b["bicristal"] / dist(gr["bicristale_r"], gr["bicristale_l"]))
     # height: ASIS above the hip joint centres (Harrington's y), subject vs generic
     y_p = jc.pelvis[:3, 1]
     asis = 0.5 * (jc.bony["ASIS_r"] + jc.bony["ASIS_l"])
@@ -544,8 +585,12 @@ def bone_scales(jc: JointCentres, g: GenericSkeleton) -> dict[str, NDArray[np.fl
         out[f"tibia_{s}"] = np.array([s_tw, length(f"walker_knee_{s}", f"ankle_{s}"), s_tw])
         out[f"patella_{s}"] = np.full(3, s_kw)
         s_foot = _clamp(b[f"foot_{s}"] / dist(gr[f"heel_{s}"], gr[f"toe_{s}"]))
+        # height (bone frame y, up): the ankle above the calcaneus on its heel pad (when the
+        # floor is known); a uniform scale from the foot's length put the calcaneus of long-footed
+        # bodies near the floor or, with the ankle at its anatomical height, through it
+        s_fy = _foot_height_scale(g, s, b[f"foot_height_{s}"]) if f"foot_height_{s}" in b else s_foot
         for body in (f"talus_{s}", f"calcn_{s}", f"toes_{s}"):
-            out[body] = np.full(3, s_foot)
+            out[body] = np.array([s_foot, s_fy, s_foot])
         # the shoulder blade lies on the ribcage and takes the thorax' scale: bi-acromial
         # across, the thorax height up (a uniform bi-acromial scale, the old rule, raised
         # the acromions above the scaled thorax by (s_biac - s_thorax) x 0.1 m, 15-40 mm on
@@ -799,7 +844,7 @@ def place_skeleton(rest_vertices_mm: Any, landmarks: LandmarkSet, generic: Gener
 
 def _place_rules(v: NDArray, skin: Mapping[str, Any], g: GenericSkeleton, translation_mm: Any,
                  ik_iterations: int) -> SubjectSkeleton:
-    jc = joint_centres(skin, g, translation_mm)
+    jc = joint_centres(skin, g, translation_mm, float(v[:, 2].min()))
     scales = bone_scales(jc, g)
     scaled = _scaled_tree(g, scales)
     q_rest, rms, ik = _ik(scaled, g, jc, scales, _initial_pose(scaled, jc, g), ik_iterations)

@@ -49,7 +49,7 @@ def measure_bony(p: Mapping[str, NDArray]) -> dict[str, float]:
         "humerus": 1000 * float(np.linalg.norm(p[f"acromion_{s}"] - p[f"radiale_{s}"])),
         "forearm": 1000 * float(np.linalg.norm(p[f"radiale_{s}"] - p[f"radial_styloid_{s}"])),
         "biacromial": 1000 * float(np.linalg.norm(p["acromion_r"] - p["acromion_l"])),
-        "bicristal": 1000 * float(np.linalg.norm(p["iliocristale_r"] - p["iliocristale_l"])),
+        "bicristal": 1000 * float(np.linalg.norm(p["bicristale_r"] - p["bicristale_l"])),
     }
 
 
@@ -59,12 +59,85 @@ HEIGHTS = {"trochanterionheight": "trochanterion_r", "lateralfemoralepicondylehe
            "iliocristaleheight": "iliocristale_r", "acromialheight": "acromion_r"}
 
 
+#: the leg bodies :func:`ansur_points` turns (the shank about the ankle, the thigh about the knee)
+_SHANK_BODIES = ("tibia",)
+_THIGH_BODIES = ("femur", "patella")
+_FOOT_BODIES = ("talus", "calcn", "toes")
+#: the femur's mechanical axis (hip -> knee centre) from the vertical in two-legged stance, the
+#: knee medial of the hip (deg; Moreland et al. 1987: the limb's mechanical axis ~3 deg)
+FEMUR_STANCE_DEG = 3.0
+
+
+def ansur_points(skeleton: Any, frames: tuple | None = None) -> dict[str, NDArray[np.float64]]:
+    """The skeleton's bony landmarks (model frame, m) in ANSUR's standing posture, heels together,
+    from its rest pose, in the frontal plane (turns about the model's anterior axis): each
+    shank (tibia with the fibula) turned about its ankle joint centre until it (knee -> ankle
+    centre) is vertical, so that the knee joint line is level (Moreland et al. 1987, JBJS
+    69-A:745: about parallel to the floor in two-legged stance; the BSM upright, q = 0, has its
+    shank vertical and its epicondyles within 4 mm of level); each thigh (femur, patella) carried
+    to the turned knee and turned about it until its mechanical axis (hip -> knee) stands
+    :data:`FEMUR_STANCE_DEG` from the vertical, the knee medial; the feet stay planted; the
+    pelvis and everything above rise by the mean rise of the two hips. For heights only: the
+    turned hips no longer meet the pelvis across (a few cm), which no height or length here
+    measures.
+
+    A body's rest pose is Anny's A-pose, legs abducted 6-10 deg at the hip -> ankle axis (ankles
+    ~440 mm apart): measured there (rule skeletons of 60 ANSUR training bodies), the lateral
+    femoral epicondyle stands ~5 mm higher and the (medial) tibiale ~7 mm lower than standing
+    (ANSUR's epicondyle - tibiale 12 mm too large), the trochanterion and the lateral malleolus
+    ~5 mm higher, the hips ~8 mm lower (:func:`stance_lift_mm`). ``frames``: the skeleton's
+    :meth:`~engine.skeleton.placement.SubjectSkeleton.rest_frames` when already at hand."""
+    _, centres, bony = frames if frames is not None else skeleton.rest_frames()
+    shank_turn, thigh_turn, lift = _stance_turns(centres)
+    out = {}
+    for name, p in bony.items():
+        body = skeleton.bony[name][0]
+        base, side = (body[:-2], body[-1]) if body[-2:] in ("_r", "_l") else (body, "")
+        if base in _SHANK_BODIES:
+            ankle, r = shank_turn[side]
+            out[name] = ankle + r @ (p - ankle)
+        elif base in _THIGH_BODIES:
+            knee, knee2, r = thigh_turn[side]
+            out[name] = knee2 + r @ (p - knee)
+        elif base in _FOOT_BODIES:
+            out[name] = p
+        else:
+            out[name] = p + lift
+    return out
+
+
+def stance_lift_mm(skeleton: Any, frames: tuple | None = None) -> float:
+    """How much higher the pelvis and everything above it stand in ANSUR's posture than at rest
+    (mm; :func:`ansur_points`): the straightening of the A-pose legs. A body fitted to a
+    stature measured at rest is this much taller standing."""
+    _, centres, _ = frames if frames is not None else skeleton.rest_frames()
+    return 1000.0 * float(_stance_turns(centres)[2][1])
+
+
+def _stance_turns(centres: Mapping[str, NDArray]) -> tuple[dict, dict, NDArray]:
+    """The turns of :func:`ansur_points` from the rest joint centres (model frame, m): per side
+    ``(ankle, R)`` of the shank and ``(knee, turned knee, R)`` of the thigh, and the lift (3,)."""
+    from .placement import rotation_between
+
+    up = np.array([0.0, 1.0, 0.0])
+    a = np.radians(FEMUR_STANCE_DEG)
+    shank_turn, thigh_turn, rise = {}, {}, []
+    for s, sg in (("r", 1.0), ("l", -1.0)):
+        hip, knee, ankle = centres[f"hip_{s}"], centres[f"walker_knee_{s}"], centres[f"ankle_{s}"]
+        r_s = rotation_between(np.array([0.0, (knee - ankle)[1], (knee - ankle)[2]]), up)
+        knee2 = ankle + r_s @ (knee - ankle)
+        r_f = rotation_between(np.array([0.0, (hip - knee)[1], (hip - knee)[2]]), np.array([0.0, np.cos(a), sg * np.sin(a)]))
+        shank_turn[s], thigh_turn[s] = (ankle, r_s), (knee, knee2, r_f)
+        rise.append(float((knee2 + r_f @ (hip - knee) - hip) @ up))
+    return shank_turn, thigh_turn, float(np.mean(rise)) * up
+
+
 def bony_heights_mm(skeleton: Any, floor_mm: float, points: Mapping[str, NDArray] | None = None) -> dict[str, float]:
-    """ANSUR's bony landmark heights (:data:`HEIGHTS`, mm) of a placed skeleton at rest: the
+    """ANSUR's bony landmark heights (:data:`HEIGHTS`, mm) of a placed skeleton: the
     landmarks' world height (LPS +z) above ``floor_mm`` (the body's sole, e.g. its lowest
-    vertex; ANSUR measures standing, from the floor). ``points``: the skeleton's
-    :meth:`~engine.skeleton.placement.SubjectSkeleton.bony_points` when already at hand."""
-    p = skeleton.bony_points() if points is None else points
+    vertex; ANSUR measures standing, heels together, from the floor) in ANSUR's posture
+    (:func:`ansur_points` of the rest pose). ``points``: those points when already at hand."""
+    p = ansur_points(skeleton) if points is None else points
     w = skeleton.world.apply_np(np.array([p[n] for n in HEIGHTS.values()]))
     return {k: float(z - floor_mm) for k, z in zip(HEIGHTS, w[:, 2])}
 
@@ -104,7 +177,7 @@ def stretch_skeleton(skeleton: Any, residuals_mm: Mapping[str, float], meshes: b
     tree: KinematicTree = skeleton.tree
     names = tree.body_names
     world, centres, bony = frames if frames is not None else skeleton.rest_frames()
-    meas = measure_bony(bony)
+    meas = measure_bony(ansur_points(skeleton, (world, centres, bony)))
     # per body: an affine map (model frame at rest) applied to its meshes, bony points and child joints
     maps: dict[int, tuple[NDArray, NDArray]] = {}
     for key, (bodies, prox, dist) in LENGTH_SEGMENTS.items():
@@ -115,10 +188,10 @@ def stretch_skeleton(skeleton: Any, residuals_mm: Mapping[str, float], meshes: b
                 maps[names.index(f"{body}_{s}")] = (a, b)
     pel = names.index("pelvis")
     k = (meas["bicristal"] + residuals_mm.get("bicristal", 0.0)) / meas["bicristal"]
-    mid = 0.5 * (bony["iliocristale_r"] + bony["iliocristale_l"])
-    a1, b1 = affine_about(mid, bony["iliocristale_r"] - bony["iliocristale_l"], k)
+    mid = 0.5 * (bony["bicristale_r"] + bony["bicristale_l"])
+    a1, b1 = affine_about(mid, bony["bicristale_r"] - bony["bicristale_l"], k)
     hips = 0.5 * (centres["hip_r"] + centres["hip_l"])
-    h_crest = float((mid - hips) @ up)
+    h_crest = float((0.5 * (bony["iliocristale_r"] + bony["iliocristale_l"]) - hips) @ up)
     a2, b2 = affine_about(hips, up, (h_crest + shifts["pelvis"]) / h_crest)
     maps[pel] = (a2 @ a1, a2 @ b1 + b2)
     lateral = bony["acromion_r"] - bony["acromion_l"]

@@ -74,7 +74,7 @@ def test_every_landmark_lies_on_its_bone_at_the_expected_end_and_side(skeletons)
             near = v[np.abs(t - (p - c) @ axis) < 0.1 * np.ptp(t)]
             direction = {"lateral": np.array([lat, 0, 0]), "medial": np.array([-lat, 0, 0]),
                          "anterior": np.array([0, -1.0, 0]), "posterior": np.array([0, 1.0, 0]),
-                         "superior": np.array([0, 0, 1.0])}.get(lm.side)
+                         "superior": np.array([0, 0, 1.0]), "inferior": np.array([0, 0, -1.0])}.get(lm.side)
             # (the trochanterion is the top of the trochanter, not of the femur: its end suffices)
             if direction is not None and not (lm.side == "superior" and lm.end == "proximal"):
                 score = near @ direction
@@ -87,3 +87,36 @@ def test_every_landmark_lies_on_its_bone_at_the_expected_end_and_side(skeletons)
             assert lat * (lat_p[0] - med_p[0]) > 30.0
             fib = meshes[f"{s}_fibula"]
             assert lat_p[2] - fib[:, 2].min() < 0.1 * np.ptp(fib[:, 2])
+
+
+def test_height_landmarks_are_anatomys_on_the_generic_skeleton():
+    """ANSUR's height landmarks on the generic BSM upright (q = 0; model frame, m: +X anterior, +Y
+    up, +Z right): the iliocristale is the crest's top midway between the ASIS and the PSIS (not
+    the pelvis' lateral extreme, the bicristal point, ~60 mm lower); the lateral malleolus lies
+    on the malleolus, below the talar dome; the calcaneus rests on its tuberosity."""
+    g = generic_skeleton()
+    res = g.bsm.fk(torch.zeros(1, 46, dtype=torch.float64))
+    mesh = {m.name: m for m in g.bsm.meshes}
+
+    def verts(name):
+        t = res.body(mesh[name].body)[0].numpy()
+        return mesh[name].vertices @ t[:3, :3].T + t[:3, 3]
+
+    p = g.rest
+    for s, sg in (("r", 1.0), ("l", -1.0)):
+        pel = verts(f"{s}_pelvis")
+        assert p[f"PSIS_{s}"][0] < p[f"iliocristale_{s}"][0] < p[f"ASIS_{s}"][0]
+        assert p[f"iliocristale_{s}"][1] > pel[:, 1].max() - 0.005  # within 5 mm of the pelvis' top
+        assert p[f"iliocristale_{s}"][1] > p[f"bicristale_{s}"][1] + 0.04
+        assert sg * p[f"bicristale_{s}"][2] == pytest.approx((sg * pel[:, 2]).max())
+        # the crest's top stands about as far above the hip centre as ANSUR's iliocristale
+        # above its trochanterion (157 mm, training-half mean), the trochanter tip at the hip's level
+        assert 0.13 < p[f"iliocristale_{s}"][1] - g.joints[f"hip_{s}"][1] < 0.19
+        assert abs(p[f"trochanterion_{s}"][1] - g.joints[f"hip_{s}"][1]) < 0.01
+        fib, tal = verts(f"{s}_fibula"), verts(f"{s}_talus")
+        assert fib[:, 1].min() < p[f"malleolus_lat_{s}"][1] < tal[:, 1].max()
+        assert sg * p[f"malleolus_lat_{s}"][2] > (sg * fib[fib[:, 1] < tal[:, 1].max(), 2]).max() - 1e-12
+        calc = verts(f"{s}_foot")
+        heel = calc[calc[:, 0] < calc[:, 0].min() + 0.05]
+        assert p[f"calcaneus_bottom_{s}"][1] == pytest.approx(heel[:, 1].min())
+        assert p[f"calcaneus_bottom_{s}"][1] < g.joints[f"subtalar_{s}"][1]

@@ -7,8 +7,8 @@ import torch
 
 from intus.engine.skeleton.landmarks import LANDMARKS, anny_landmarks, build_anny_landmarks
 from intus.engine.mesh import winding_numbers
-from intus.engine.skeleton.placement import (JOINT_TARGETS, SOFT_TISSUE_MM, joint_centres, place_skeleton,
-                                       rotation_between)
+from intus.engine.skeleton.placement import (JOINT_TARGETS, SOFT_TISSUE_MM, generic_skeleton, joint_centres,
+                                       place_skeleton, rotation_between)
 
 #: shapes spanning Anny's adult phenotypes (gender 0 male .. 1 female)
 SHAPES = [
@@ -82,7 +82,14 @@ def test_hip_centre_is_harringtons_regression():
         np.testing.assert_allclose(jc.joints[f"walker_knee_{side}"], [0, 0.5, z * 0.09], atol=1e-12)
         np.testing.assert_allclose(jc.joints[f"elbow_{side}"], [0, 1.15, z * 0.205], atol=1e-12)
         np.testing.assert_allclose(jc.joints[f"radius_hand_{side}"], [0, 0.85, z * 0.225], atol=1e-12)
-        np.testing.assert_allclose(jc.joints[f"ankle_{side}"], [0, 0.075, z * 0.095], atol=1e-12)
+        # the ankle: the intermalleolar point across, its height the lateral malleolus' less the
+        # generic joint's depth below the bony one, scaled by the bony foot length (heel -> toe)
+        g = generic_skeleton()
+        k = (0.26 - (SOFT_TISSUE_MM["heel"] + SOFT_TISSUE_MM["toe"]) / 1000) / np.linalg.norm(
+            g.rest[f"toe_{side}"] - g.rest[f"heel_{side}"])
+        depth = g.rest[f"malleolus_lat_{side}"][1] - g.joints[f"ankle_{side}"][1]
+        assert 0.005 < depth < 0.02  # the BSM's talocrural centre lies below its malleoli
+        np.testing.assert_allclose(jc.joints[f"ankle_{side}"], [0, 0.07 - k * depth, z * 0.095], atol=1e-12)
     assert jc.breadths["pelvis_width"] == pytest.approx(0.24)
     assert jc.breadths["pelvis_depth"] == pytest.approx(pd_mm / 1000)
     assert jc.joints["lumbosacral"][0] < 0.06 and abs(jc.joints["lumbosacral"][2]) < 1e-12
