@@ -342,9 +342,13 @@ def model_card(m: Mapping[str, Any]) -> str:
     row = lambda name, d: f"| {name} | " + " | ".join(f"{d[k]:.1f}" for k in q) + " |"  # noqa: E731
     return "\n".join([
         "# Learned skeleton (Intus): model card", "",
-        "**What**: a ridge regressor from the body's outside (features measured on the rest surface of the "
-        "fitted body: stature, skin-landmark heights, lengths and breadths, trunk depths, torso and limb tapes, "
-        "skin foot and hand lengths, and the rule-based skeleton's own bony measurements and heights) to ANSUR's "
+        "**What**: a ridge regressor from the body (core features: the body's own measurements - stature, "
+        "mass, chest, waist and buttock circumference as `engine.body.measure.measure_model` takes them - and its "
+        "sex, with a slope per sex; beside them, at a scale chosen per target by cross-validation, features "
+        "measured on the rest surface: stature, skin-landmark heights, lengths and breadths, trunk depths, torso "
+        "and limb tapes, skin foot and hand lengths, and the rule-based skeleton's own bony measurements and "
+        "heights; a second model of the surface features alone serves bodies whose measurements are not given) "
+        "to ANSUR's "
         "bony measurements (femur, tibia, humerus and forearm lengths, bi-acromial and bicristal breadths, six bony "
         "heights above the floor), and a skeleton shape space: the vector (log factors on the rule-based "
         "skeleton's six lengths and breadths, four vertical shifts in 100 mm units; PCA basis of the training "
@@ -380,9 +384,11 @@ def model_card(m: Mapping[str, Any]) -> str:
         "**Limits**: adults 17-58 of the US Army (fit, young, few very old or obese people); Anny bodies fitted to "
         "five outside measurements, so the model can carry no more than they say (it ties the regression from "
         "them); the learned part changes four bone lengths, two breadths and four vertical offsets only (joint "
-        "positions elsewhere, bone cross-sections and the spine follow the rules); the shifts reach ANSUR's bony "
-        "heights by moving sub-skeletons against each other (the tibia into the talus, femur against tibia, the "
-        "ilium stretched), which no anatomy does, so the default placement leaves them out; vectors are clipped "
+        "positions elsewhere, bone cross-sections and the spine follow the rules); bony landmarks and heights are "
+        "measured in ANSUR's standing posture (`engine.skeleton.shape.ansur_points`); the shifts (feet height, "
+        "femur over tibia, ilium height, shoulder girdle) are small beside the rule skeleton now (means within "
+        "10 mm) but the knee shift moves the femur against the tibia, which no anatomy does, so the default "
+        "placement leaves the shifts out and `learned-heights` applies them; vectors are clipped "
         "to 3 training s.d. per PCA component; children or bodies far from the training range get the clipped "
         "correction.", "",
     ])
