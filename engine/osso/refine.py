@@ -516,7 +516,7 @@ def forearm_depth(transforms: dict[str, GroupTransform], joint_centres: Mapping[
     carried to the new wrist). ``joint_centres``: the placed (unrefined) joints ``{joint:
     (3,) mm}``, whose elbow -> wrist distance is the forearm's 3-D length. Returns per side
     ``{"rise_mm", "fit_rise_mm", "foreshortening_rise_mm"}`` (anterior positive, mm)."""
-    from ..skeleton.placement import rotation_between
+    from ..skeleton.geometry import rotation_between
 
     moved = moved_joints(joint_centres, transforms)
     report: dict[str, dict[str, float]] = {}

@@ -138,7 +138,7 @@ def regressed_joints(rig: Rig, target_vertices_mm: NDArray) -> dict[str, NDArray
         world = jc.world_mm(t_mm)
         return {k: world[k] for k in POSE_ROBUST_JOINTS}
     from .geometry import opensim_to_lps
-    from .placement import rotation_between
+    from .geometry import rotation_between
 
     own = sk.rest_frames()[1]  # the skeleton's rest joints (model frame, m)
     rest = sk.centres.joints  # the rule centres of its rest body

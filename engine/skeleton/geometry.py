@@ -151,3 +151,24 @@ def world_meshes(meshes: Sequence[BoneMesh], posed: Sequence[torch.Tensor], batc
         w = opensim_to_lps(v[batch_index].detach().cpu().to(torch.float64).numpy(), translation_mm)
         out.append(Mesh(w, m.faces, name=m.name, color=color))
     return out
+
+
+def rotation_between(a: Any, b: Any) -> NDArray[np.float64]:
+    """Smallest rotation (3x3) taking direction ``a`` to direction ``b`` (axis ``a x b``; a
+    half turn about a perpendicular axis when they are opposite)."""
+    a, b = (np.asarray(x, float) for x in (a, b))
+    na, nb = float(np.linalg.norm(a)), float(np.linalg.norm(b))
+    if na < 1e-12 or nb < 1e-12:
+        raise ModelError("degenerate landmark geometry (two landmarks coincide)")
+    a, b = a / na, b / nb
+    v = np.cross(a, b)
+    s, c = np.linalg.norm(v), float(a @ b)
+    if s < 1e-12:
+        if c > 0:
+            return np.eye(3)
+        perp = np.cross(a, [1.0, 0, 0] if abs(a[0]) < 0.9 else [0, 1.0, 0])
+        perp = perp / np.linalg.norm(perp)
+        return 2 * np.outer(perp, perp) - np.eye(3)
+    k = v / s
+    kk = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+    return np.eye(3) + s * kk + (1 - c) * (kk @ kk)

@@ -92,7 +92,7 @@ from ..errors import InputError, ModelError
 from ..mesh import Mesh
 from .bsm import POSE_DOF, BsmMesh, BsmModel, SpineSegment, ScapulaJoint, default_bsm
 from .functions import MultiplierFunction
-from .geometry import MODEL_TO_MM, OPENSIM_TO_LPS, lps_to_opensim, opensim_to_lps
+from .geometry import MODEL_TO_MM, OPENSIM_TO_LPS, lps_to_opensim, opensim_to_lps, rotation_between
 from .kinematics import (CompiledTree, ConstantCurvatureJoint, EllipsoidJoint, JointMotion, KinematicTree,
                          SpatialJoint, fk)
 from .landmarks import LandmarkSet
@@ -127,21 +127,6 @@ def _unit(a: Any) -> NDArray[np.float64]:
     if n < 1e-12:
         raise ModelError("degenerate landmark geometry (two landmarks coincide)")
     return a / n
-
-
-def rotation_between(a: NDArray, b: NDArray) -> NDArray[np.float64]:
-    """Smallest rotation taking direction ``a`` to direction ``b`` (axis ``a x b``)."""
-    a, b = _unit(a), _unit(b)
-    v = np.cross(a, b)
-    s, c = np.linalg.norm(v), float(a @ b)
-    if s < 1e-12:
-        if c > 0:
-            return np.eye(3)
-        perp = _unit(np.cross(a, [1.0, 0, 0] if abs(a[0]) < 0.9 else [0, 1.0, 0]))
-        return 2 * np.outer(perp, perp) - np.eye(3)
-    k = v / s
-    kk = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
-    return np.eye(3) + s * kk + (1 - c) * (kk @ kk)
 
 
 def _frame(origin: NDArray, x_hint: NDArray, z_axis: NDArray) -> NDArray[np.float64]:

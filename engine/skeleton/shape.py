@@ -117,7 +117,7 @@ def stance_lift_mm(skeleton: Any, frames: tuple | None = None) -> float:
 def _stance_turns(centres: Mapping[str, NDArray]) -> tuple[dict, dict, NDArray]:
     """The turns of :func:`ansur_points` from the rest joint centres (model frame, m): per side
     ``(ankle, R)`` of the shank and ``(knee, turned knee, R)`` of the thigh, and the lift (3,)."""
-    from .placement import rotation_between
+    from .geometry import rotation_between
 
     up = np.array([0.0, 1.0, 0.0])
     a = np.radians(FEMUR_STANCE_DEG)
