@@ -43,6 +43,7 @@ from numpy.typing import NDArray
 
 from ..errors import ModelError
 from ..mesh import Mesh
+from ..skeleton.geometry import rotation_between
 from .tissues import COLORS, BodyTissues
 
 #: provenance note of the interim bone placement
@@ -55,23 +56,6 @@ _TRUNK = {"pelvis", "lumbar_body", "thorax", "scapula_r", "scapula_l"}
 _HEAD = {"hat_skull", "hat_jaw"}
 
 
-def _rotation_between(a: NDArray, b: NDArray) -> NDArray[np.float64]:
-    """The minimal rotation taking direction ``a`` to direction ``b``."""
-    a = a / np.linalg.norm(a)
-    b = b / np.linalg.norm(b)
-    v = np.cross(a, b)
-    c = float(a @ b)
-    if np.linalg.norm(v) < 1e-12:
-        if c > 0:
-            return np.eye(3)
-        p = np.array([1.0, 0, 0]) if abs(a[0]) < 0.9 else np.array([0, 1.0, 0])
-        u = np.cross(a, p)
-        u /= np.linalg.norm(u)
-        return 2 * np.outer(u, u) - np.eye(3)
-    k = np.array([[0, -v[2], v[1]], [v[2], 0, -v[0]], [-v[1], v[0], 0]])
-    return np.eye(3) + k + k @ k * (1.0 / (1.0 + c))
-
-
 def _segment_map(a_src: NDArray, b_src: NDArray, a_dst: NDArray, b_dst: NDArray, width: float):
     """x -> a_dst + R (s_axial P + width (I - P)) (x - a_src), P the projector on the source axis."""
     d_src, d_dst = b_src - a_src, b_dst - a_dst
@@ -81,7 +65,7 @@ def _segment_map(a_src: NDArray, b_src: NDArray, a_dst: NDArray, b_dst: NDArray,
     u = d_src / l_src
     p = np.outer(u, u)
     s_axial = float(np.linalg.norm(d_dst)) / l_src
-    m = _rotation_between(d_src, d_dst) @ (s_axial * p + width * (np.eye(3) - p))
+    m = rotation_between(d_src, d_dst) @ (s_axial * p + width * (np.eye(3) - p))
     return lambda x: (np.asarray(x) - a_src) @ m.T + a_dst
 
 
