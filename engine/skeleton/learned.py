@@ -475,10 +475,11 @@ def learned_skeleton(rules: Any, vertices_mm: Any, landmarks_mm: Mapping[str, An
 
     ``heights=False`` (``skeleton.placement = "learned"``, the default placement) applies the
     bone lengths and breadths only, the vertical shifts set to 0: the shifts match ANSUR's bony
-    heights by moving whole sub-skeletons against each other (the tibia into the talus, the
-    femur against the tibia, the ilium stretched ~1.75x vertically), which no anatomy does; the
-    six lengths and breadths do not depend on them. ``heights=True`` (``"learned-heights"``)
-    applies the whole vector: ANSUR's bony heights, with those artefacts."""
+    heights by moving sub-skeletons against each other (the feet stretched vertically, the
+    femur against the tibia, the ilium stretched, the shoulder girdle moved; with the landmarks
+    and posture on ANSUR's definitions their means are within 10 mm, spreads 8-23 mm), and the
+    knee's has no anatomical equivalent; the six lengths and breadths do not depend on them.
+    ``heights=True`` (``"learned-heights"``) applies the whole vector: ANSUR's bony heights."""
     mdl = model or learned_model()
     if getattr(rules, "floor_mm", None) is None:
         from dataclasses import replace

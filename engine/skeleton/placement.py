@@ -806,7 +806,7 @@ def place_skeleton(rest_vertices_mm: Any, landmarks: LandmarkSet, generic: Gener
     ``skeleton``: ``"learned"`` (default) corrects the rule-based skeleton's bone lengths and
     breadths by the model learned from ANSUR II (:func:`engine.skeleton.learned.learned_skeleton`);
     ``"learned-heights"`` also applies its vertical shifts (ANSUR's bony heights, by moving
-    sub-skeletons against each other: not anatomical); ``"rules"``
+    sub-skeletons against each other: the knee's moves the femur against the tibia); ``"rules"``
     keeps the rule-based placement described in the module docstring. ``model_path``: a
     learned skeleton trained by ``intus train skeleton`` (``learned_skeleton.npz``) instead of
     the shipped one. ``body``: the body's own measurements and sex
