@@ -127,6 +127,13 @@ def fit_model() -> Any:
     return AnnyModel(list(LOCAL))
 
 
+def ansur_named(m: Any) -> dict[str, float]:
+    """:data:`INPUTS` (ANSUR's names; mm, kg) of :class:`engine.body.measure.BodyMeasurements`
+    ``m`` (NaN for a girth not found)."""
+    return {"stature": m.stature_mm, "weightkg": m.mass_kg, "chestcircumference": m.chest_mm or np.nan,
+            "waistcircumference": m.waist_mm or np.nan, "buttockcircumference": m.hip_mm or np.nan}
+
+
 def body_measurements(model: Any, phen: dict[str, float], surface: bool = True
                       ) -> tuple[dict[str, float], NDArray | None, NDArray | None]:
     """ANSUR-named measurements of an Anny body (:data:`INPUTS`; rest pose), its zero-pose
@@ -136,9 +143,7 @@ def body_measurements(model: Any, phen: dict[str, float], surface: bool = True
     from ..body.measure import measure_model
 
     shape = model.shape_from_dict(phen)
-    m = measure_model(model, shape)
-    meas = {"stature": m.stature_mm, "weightkg": m.mass_kg, "chestcircumference": m.chest_mm or np.nan,
-            "waistcircumference": m.waist_mm or np.nan, "buttockcircumference": m.hip_mm or np.nan}
+    meas = ansur_named(measure_model(model, shape))
     if not surface:
         return meas, None, None
     with torch.no_grad():

@@ -60,6 +60,7 @@ from numpy.typing import NDArray
 
 from ..errors import InputError, ModelError
 from ..paths import resources_dir
+from .ansur import INPUTS, ansur_named
 from .shape import HEIGHTS, QUANTITIES, SHIFTS, ansur_points, bony_heights_mm, measure_bony, stretch_skeleton
 
 #: components of the skeleton shape vector: log factors of :data:`QUANTITIES`, then the
@@ -97,8 +98,8 @@ FEATURES = (("stature",) + tuple(f"height_{n}" for n in _HEIGHTS) + tuple(f"brea
             + ("tape_chest",) + tuple(f"tape_waist_{f:.1f}" for f in _WAIST_LEVELS) + ("tape_buttock",)
             + tuple(f"rules_{h}" for h in HEIGHTS) + ("foot_skin", "hand_skin", "tape_thigh", "tape_calf"))
 #: the body's own outside measurements (:func:`engine.body.measure.measure_model` of the body
-#: model's shape, ANSUR's names: what the ANSUR body fit matched; mm, kg)
-BODY = ("stature", "weightkg", "chestcircumference", "waistcircumference", "buttockcircumference")
+#: model's shape, ANSUR's names: what the ANSUR body fit matched, :data:`engine.skeleton.ansur.INPUTS`; mm, kg)
+BODY = INPUTS
 #: the core features (:func:`core_features`): the body's measurements, its sex (Anny's gender
 #: parameter: 0 male, 1 female) and the measurements times it (a slope per sex)
 CORE = tuple(f"body_{k}" for k in BODY) + ("female",) + tuple(f"female_x_body_{k}" for k in BODY)
@@ -127,7 +128,7 @@ def apply_vector(skeleton: Any, v: Any, meshes: bool = True) -> Any:
     frames = _rest_frames(skeleton)
     m0 = measure_bony(ansur_points(skeleton, frames))
     return stretch_skeleton(skeleton, {q: float(m0[q] * np.expm1(x)) for q, x in zip(QUANTITIES, v[:N_LOG])}, meshes,
-                            {k: float(SHIFT_UNIT_MM * x) for k, x in zip(SHIFTS, v[N_LOG:])}, frames)
+                            {k: float(SHIFT_UNIT_MM * x) for k, x in zip(SHIFTS, v[N_LOG:])}, frames, m0)
 
 
 def _rest_frames(skeleton: Any) -> tuple:
@@ -265,12 +266,9 @@ def body_measurements(model: Any, shape: Any, female: float | None = None) -> di
     sex from ``female`` or the shape's ``gender`` parameter (Anny)."""
     from ..body.measure import measure_model
 
-    m = measure_model(model, shape)
     if female is None:
         female = float(model.shape_to_dict(shape).get("gender", np.nan))
-    return {"stature": m.stature_mm, "weightkg": m.mass_kg, "chestcircumference": m.chest_mm or np.nan,
-            "waistcircumference": m.waist_mm or np.nan, "buttockcircumference": m.hip_mm or np.nan,
-            "female": float(female)}
+    return {**ansur_named(measure_model(model, shape)), "female": float(female)}
 
 
 def body_features(vertices_mm: Any, landmarks_mm: Mapping[str, Any], rules: Any) -> NDArray[np.float64]:
@@ -537,22 +535,22 @@ def cross_validate(x: NDArray, truth: NDArray, alphas: Sequence[float], folds: i
     ``predicted_mm`` (N, T). A placed skeleton measures what is predicted to the vector fit's
     residual (< 0.5 mm; clipping aside)."""
     fold = _folds(len(x), folds, seed)
-    grid = [(c, a) for c in (scales if n_core else (1.0,)) for a in alphas]
-    preds, errs = [], []
-    for c, a in grid:
+    cs = tuple(scales) if n_core else (1.0,)
+    t_n = truth.shape[1]
+    errs = np.empty((len(cs), len(alphas), t_n))
+    preds: dict[tuple[int, int], NDArray] = {}
+    for (i, c), (j, a) in ((ic, ja) for ic in enumerate(cs) for ja in enumerate(alphas)):
         p = np.empty_like(truth)
         for f in range(folds):
             tr, te = fold != f, fold == f
             p[te] = _regressor(x[tr], truth[tr], a, n_core, c).predict(x[te][:, n_core:], x[te][:, :n_core])
-        preds.append(p)
-        errs.append(np.abs(p - truth).mean(0))
-    errs_a = np.array(errs)
-    best = errs_a.argmin(0)
-    pred = np.stack([preds[b][:, t] for t, b in enumerate(best)], 1)
-    by_alpha = {float(a): [float(errs_a[[k for k, (c, aa) in enumerate(grid) if aa == a and c == grid[best[t]][0]][0], t])
-                           for t in range(truth.shape[1])] for a in alphas}
-    return {"alpha": np.array([grid[b][1] for b in best], float), "scale": np.array([grid[b][0] for b in best], float),
-            "mae": np.abs(pred - truth).mean(0), "bias": (pred - truth).mean(0), "mae_by_alpha": by_alpha,
+        preds[i, j] = p
+        errs[i, j] = np.abs(p - truth).mean(0)
+    bs, ba = np.unravel_index(errs.reshape(-1, t_n).argmin(0), errs.shape[:2])
+    pred = np.stack([preds[bs[t], ba[t]][:, t] for t in range(t_n)], 1)
+    return {"alpha": np.array([alphas[j] for j in ba], float), "scale": np.array([cs[i] for i in bs], float),
+            "mae": np.abs(pred - truth).mean(0), "bias": (pred - truth).mean(0),
+            "mae_by_alpha": {float(a): errs[bs, j, np.arange(t_n)].tolist() for j, a in enumerate(alphas)},
             "predicted_mm": pred}
 
 

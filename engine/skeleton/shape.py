@@ -143,7 +143,8 @@ def bony_heights_mm(skeleton: Any, floor_mm: float, points: Mapping[str, NDArray
 
 
 def stretch_skeleton(skeleton: Any, residuals_mm: Mapping[str, float], meshes: bool = True,
-                     shifts_mm: Mapping[str, float] | None = None, frames: tuple | None = None) -> Any:
+                     shifts_mm: Mapping[str, float] | None = None, frames: tuple | None = None,
+                     measured: Mapping[str, float] | None = None) -> Any:
     """A copy of a :class:`~engine.skeleton.placement.SubjectSkeleton` whose bones carry the
     residuals (mm, :data:`QUANTITIES`), as per-segment scale factors ``(L + r) / L``
     (``L`` the skeleton's own :meth:`~engine.skeleton.placement.SubjectSkeleton.measurements_mm`):
@@ -170,14 +171,14 @@ def stretch_skeleton(skeleton: Any, residuals_mm: Mapping[str, float], meshes: b
     lumbar arc: the thorax, arms and head stay where the body has them (``acromion`` apart).
     ``meshes=False`` leaves the bone meshes as they are (for measuring only: faster);
     ``frames``: the skeleton's own :meth:`~engine.skeleton.placement.SubjectSkeleton.rest_frames`
-    when already at hand.
+    when already at hand; ``measured``: its :func:`measure_bony` of :func:`ansur_points`, likewise.
     """
     shifts = {k: 1e-3 * float((shifts_mm or {}).get(k, 0.0)) for k in SHIFTS}  # m
     up = np.array([0.0, 1.0, 0.0])  # model frame (OpenSim +Y = world +z)
     tree: KinematicTree = skeleton.tree
     names = tree.body_names
     world, centres, bony = frames if frames is not None else skeleton.rest_frames()
-    meas = measure_bony(ansur_points(skeleton, (world, centres, bony)))
+    meas = measured if measured is not None else measure_bony(ansur_points(skeleton, (world, centres, bony)))
     # per body: an affine map (model frame at rest) applied to its meshes, bony points and child joints
     maps: dict[int, tuple[NDArray, NDArray]] = {}
     for key, (bodies, prox, dist) in LENGTH_SEGMENTS.items():
