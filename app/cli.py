@@ -356,8 +356,10 @@ def build_parser() -> argparse.ArgumentParser:
                     "published SKEL model (skel_male.pkl / skel_female.pkl; needs intus[skel-published])")
     pr.add_argument("--model", metavar="PATH", help="the same as --setting model=PATH: a trained model "
                     "(e.g. written by 'intus train NAME') for a predictor that declares a 'model' setting")
-    pr.add_argument("--skeleton", choices=("learned", "learned-heights", "rules"), help="the same as --setting skeleton=...: for "
-                    "skel, the skeleton learned from ANSUR II (default; learned-heights also applies its non-anatomical vertical shifts) or the rule-based placement")
+    pr.add_argument("--skeleton", choices=("learned", "learned-lengths", "learned-heights", "rules"),
+                    help="the same as --setting skeleton=...: for skel, the skeleton learned from ANSUR II (default: "
+                    "its bone lengths and breadths, and vertical shifts within anatomical bounds; learned-lengths: "
+                    "no shifts; learned-heights: unbounded shifts) or the rule-based placement")
     pr.add_argument("--grid", choices=("MRI", "mri", "mm"), help="the same as --setting grid=...: for hit, "
                     "predict on the MRI's grid (default) or on a mm grid around the body (spacing_mm, 2 mm)")
     _output_args(pr)

@@ -146,7 +146,7 @@ def evaluate_subjects(job: tuple) -> dict[str, list]:
     from intus.engine.paths import cache_dir
     from intus.engine.skeleton.ansur import INPUTS, QUANTITIES, ansur_inputs, fit_body, fit_model, surrogate
     from intus.engine.skeleton.landmarks import anny_landmarks
-    from intus.engine.skeleton.learned import (PLACEMENT_TOL, apply_vector, body_features, core_features, fit_vector,
+    from intus.engine.skeleton.learned import (N_LOG, PLACEMENT_TOL, SHIFT_UNIT_MM, apply_vector, body_features, core_features, fit_vector,
                                                learned_model, learned_skeleton)
     from intus.engine.skeleton.placement import generic_skeleton, place_skeleton
     from intus.engine.skeleton.shape import HEIGHTS, bony_heights_mm
@@ -159,7 +159,8 @@ def evaluate_subjects(job: tuple) -> dict[str, list]:
     other = learned_model(other_path) if other_path and not bodies_only else None
     cached = load_bodies(samples, seed)
     out: dict[str, list] = {k: [] for k in ("pl", "ph", "pr", "pg", "fr", "fr0", "prich", "t_rules", "t_learned", "t_body",
-                                            "n_eval", "conv", "c_learned", "ids", "body", "pother", "wrist", "psurf")}
+                                            "n_eval", "conv", "c_learned", "ids", "body", "pother", "wrist", "psurf",
+                                            "praw", "shifts", "pn")}
     t1 = time.perf_counter()
     with cpu_fit_mode(1):
         surs = {s: surrogate(model, s, samples, seed, cache_dir() / "ansur", 3) for s in "MF"}
@@ -194,7 +195,12 @@ def evaluate_subjects(job: tuple) -> dict[str, list]:
                     "female": float(r["sex"] == "F")}
             sk = learned_skeleton(rules, verts, lms.as_dict(verts), learned, body=meas)  # = place_skeleton's default
             tc, cc = time.perf_counter(), time.process_time()
-            sk_h = learned_skeleton(rules, verts, lms.as_dict(verts), learned, heights=True, body=meas)
+            sk_h = learned_skeleton(rules, verts, lms.as_dict(verts), learned, shifts="free", body=meas)
+            sk_n = learned_skeleton(rules, verts, lms.as_dict(verts), learned, shifts="none", body=meas)
+            m_n = sk_n.measurements_mm()
+            out["pn"].append([m_n[k] for k in QUANTITIES] + list(bony_heights_mm(sk_n, float(verts[:, 2].min())).values()))
+            out["praw"].append(learned.predict(body_features(verts, lms.as_dict(verts), rules), meas).tolist())
+            out["shifts"].append((np.asarray(sk_h.shape_vector)[N_LOG:] * SHIFT_UNIT_MM).tolist())
             sk_s = learned_skeleton(rules, verts, lms.as_dict(verts), learned)  # the surface alone
             m_s, floor = sk_s.measurements_mm(), float(verts[:, 2].min())
             out["psurf"].append([m_s[k] for k in QUANTITIES] + list(bony_heights_mm(sk_s, floor).values()))
@@ -251,9 +257,9 @@ def main(argv: list[str] | None = None) -> int:
     from intus.engine.skeleton.ansur import (INPUTS, QUANTITIES, ansur_inputs, ansur_truth, fit_body, fit_model,
                                              load_ansur, poly_features, split, surrogate)
     from intus.engine.skeleton.landmarks import anny_landmarks
-    from intus.engine.skeleton.learned import FEATURES, MODEL_PATH, _fit, body_measurements
+    from intus.engine.skeleton.learned import FEATURES, MODEL_PATH, SHIFT_BOUNDS_MM, _fit, body_measurements
     from intus.engine.skeleton.placement import generic_skeleton, place_skeleton
-    from intus.engine.skeleton.shape import HEIGHTS
+    from intus.engine.skeleton.shape import HEIGHTS, SHIFTS
 
     t_start = time.perf_counter()
     rows = load_ansur()
@@ -333,7 +339,8 @@ def main(argv: list[str] | None = None) -> int:
     mae = lambda p: np.abs(p - truth).mean(0)  # noqa: E731
     bias = lambda p: (p - truth).mean(0)  # noqa: E731
     corr = lambda p: [float(np.corrcoef(p[:, k], truth[:, k])[0, 1]) for k in range(len(names))]  # noqa: E731
-    methods = [("Intus, learned", pred_learned), ("Intus, learned with height shifts", np.array(res["ph"])),
+    methods = [("Intus, learned", pred_learned), ("Intus, learned, no height shifts", np.array(res["pn"])),
+               ("Intus, learned, unbounded height shifts", np.array(res["ph"])),
                ("Intus, learned from the surface alone", np.array(res["psurf"])),
                ("Intus, rules", pred_rules),
                ("linear regression", pred_lin), ("Anny rig joints", pred_rig)]
@@ -360,6 +367,12 @@ def main(argv: list[str] | None = None) -> int:
     print(f"{'ratio learned/lin':<25s}" + "".join(f"{v:11.2f}" for v in mae(pred_learned) / mae(pred_lin)))
     if rich is not None:
         print(f"{'ratio (more inputs)':<25s}" + "".join(f"{v:11.2f}" for v in mae(np.array(prich)) / mae(pred_lin_rich)))
+    raw = np.array(res["praw"])
+    print(f"{'regressor output':<25s}" + "".join(f"{v:11.1f}" for v in mae(raw)))
+    sh = np.array(res["shifts"])
+    print("predicted height shifts (mm; mean / s.d. / 5th-95th percentile): " + ", ".join(
+        f"{k} {a:.1f} / {b:.1f} / {c:.1f}..{d:.1f}" for k, a, b, c, d in
+        zip(SHIFTS, sh.mean(0), sh.std(0), np.percentile(sh, 5, 0), np.percentile(sh, 95, 0))))
     print(f"{'ANSUR mean':<25s}" + "".join(f"{v:11.1f}" for v in truth.mean(0)))
     print(f"{'ANSUR s.d.':<25s}" + "".join(f"{v:11.1f}" for v in truth.std(0)))
     total = time.perf_counter() - t_start
@@ -389,6 +402,12 @@ def main(argv: list[str] | None = None) -> int:
                             "trained on the same training subjects' bodies) and to the regression; the body itself "
                             "is not refitted to them",
         "mae_mm": fl(mae), "bias_mm": fl(bias), "correlation": fl(lambda p: np.array(corr(p))),
+        "regressor_output_mae_mm": dict(zip(names, map(float, mae(raw)))),
+        "predicted_shifts_mm": {"what": "the vertical shifts of the vector fitted to the predicted measurements, before "
+                                        "the default placement's bounds (learned-heights applies them as they are)",
+                                **{k: {"mean": float(a), "sd": float(b), "p5": float(c), "p95": float(d)} for k, a, b, c, d in
+                                   zip(SHIFTS, sh.mean(0), sh.std(0), np.percentile(sh, 5, 0), np.percentile(sh, 95, 0))}},
+        "shift_bounds_mm": {k: list(v) for k, v in SHIFT_BOUNDS_MM.items()},
         "body_fit_mean_abs_residual": dict(zip(INPUTS, map(float, np.nanmean(np.abs(fit_res), 0)))),
         "body_fit_median_abs_residual": dict(zip(INPUTS, map(float, np.nanmedian(np.abs(fit_res), 0)))),
         "body_fit_surrogate_start_mean_abs_residual": dict(zip(INPUTS, map(float, np.nanmean(np.abs(fit_res0), 0)))),

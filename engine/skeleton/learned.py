@@ -83,6 +83,17 @@ SIGMA_MM = 1.0
 CLIP_SD = 3.0
 #: the placement's vector fit stops at steps below this (log units: 0.04 mm on a 400 mm bone)
 PLACEMENT_TOL = 1e-4
+#: bounds (mm: lowest, highest) of the vertical shifts the default placement applies
+#: (``shifts="bounded"``), set from anatomy: the feet's height over the sole (heel pad, arch)
+#: and the iliac crest's height over the hip joints vary by about 15-20 mm between adults of
+#: one stature, the shoulder girdle rests up to ~30 mm higher or lower on the thorax; the
+#: knee's shift opens the femorotibial joint space (cartilage allows a few millimetres) and
+#: may not close it (the femoral condyles would sink into the tibia). The predicted shifts on
+#: 500 held-out ANSUR subjects (README): ankle 1.2 +- 6.2, knee 2.9 +- 3.9, pelvis -0.2 +- 8.6,
+#: acromion -8.0 +- 12.8 mm (mean +- s.d.)
+SHIFT_BOUNDS_MM = {"ankle": (-15.0, 15.0), "knee": (0.0, 5.0), "pelvis": (-20.0, 20.0), "acromion": (-30.0, 30.0)}
+#: what the learned placement does with the vector's vertical shifts
+SHIFT_MODES = ("bounded", "none", "free")
 #: skin landmarks whose height above the sole is a feature
 _HEIGHTS = ("acromion.R", "iliocristale.R", "trochanter.R", "femoral_epicondyle_lat.R", "malleolus_lat.R",
             "radial_styloid.R", "humeral_epicondyle_lat.R", "C7", "suprasternale", "ASIS.R")
@@ -154,7 +165,8 @@ class VectorFit:
 
 
 def fit_vector(skeleton: Any, target_mm: Any, prior_sd: float = PRIOR_SD, sigma_mm: float = SIGMA_MM,
-               tol: float = 1e-5, max_iterations: int = 30, step: float = 1e-4) -> VectorFit:
+               tol: float = 1e-5, max_iterations: int = 30, step: float = 1e-4,
+               hold: Mapping[int, float] | None = None) -> VectorFit:
     """The shape vector whose skeleton (:func:`apply_vector` of the rule skeleton, its floor
     ``skeleton.floor_mm`` set) has the bony measurements ``target_mm`` (:data:`TARGETS` order,
     mm; NaN targets are left out): Gauss-Newton on ``[(m(v) - target) / sigma_mm; v / prior_sd]``,
@@ -162,15 +174,21 @@ def fit_vector(skeleton: Any, target_mm: Any, prior_sd: float = PRIOR_SD, sigma_
     by the shifts and lengths below it: :func:`_model_jacobian`) and updated by Broyden's
     rank-one formula while the energy falls (one evaluation per iteration), retaken by forward
     differences (step ``step``) when it does not; stops when the step's largest component is
-    below ``tol`` (1e-5 is 0.004 mm on a 400 mm bone, 0.001 mm of a shift)."""
+    below ``tol`` (1e-5 is 0.004 mm on a 400 mm bone, 0.001 mm of a shift). ``hold``:
+    components (index into :data:`VECTOR` -> value) held at the given values; the others are
+    fitted."""
     t_all = np.asarray(target_mm, float)
     if t_all.shape != (len(TARGETS),):
         raise InputError(f"a skeleton fit takes {len(TARGETS)} target measurements ({', '.join(TARGETS)}), "
                          f"not {t_all.size}")
     ok = np.isfinite(t_all)
     t = t_all[ok]
-    n = len(VECTOR)
-    v = np.zeros(n)
+    held = dict(hold or {})
+    free = np.array([j for j in range(len(VECTOR)) if j not in held], np.int64)
+    n = len(free)
+    v = np.zeros(len(VECTOR))
+    for j, x in held.items():
+        v[j] = float(x)
     m_full = measurements(skeleton)
     if not np.isfinite(m_full[ok]).all():
         raise InputError("the skeleton's floor is not known (SubjectSkeleton.floor_mm): its bony heights "
@@ -179,23 +197,25 @@ def fit_vector(skeleton: Any, target_mm: Any, prior_sd: float = PRIOR_SD, sigma_
     def meas(sk: Any) -> NDArray:  # the fitted targets only
         return measurements(sk)[ok]
 
-    m = m_full[ok]
+    # the model Jacobian (at v = 0) is linear in the shifts: held shifts move the heights by it
+    jac = _model_jacobian(m_full)[ok][:, free]
+    m = meas(apply_vector(skeleton, v, False)) if held else m_full[ok]
 
     def energy(vv: NDArray, mm: NDArray) -> float:
-        return float(((mm - t) ** 2).sum() / sigma_mm ** 2 + (vv ** 2).sum() / prior_sd ** 2)
+        return float(((mm - t) ** 2).sum() / sigma_mm ** 2 + (vv[free] ** 2).sum() / prior_sd ** 2)
 
     def jacobian(vv: NDArray, mm: NDArray) -> NDArray:
-        return vector_jacobian(skeleton, vv, step)[ok]
+        return vector_jacobian(skeleton, vv, step)[ok][:, free]
 
-    jac = _model_jacobian(m_full)[ok]
     e0 = energy(v, m)
     converged = False
     it = 0
     for it in range(1, max_iterations + 1):
         a = jac.T @ jac / sigma_mm ** 2 + np.eye(n) / prior_sd ** 2
-        g = jac.T @ (m - t) / sigma_mm ** 2 + v / prior_sd ** 2
+        g = jac.T @ (m - t) / sigma_mm ** 2 + v[free] / prior_sd ** 2
         dv = -np.linalg.solve(a, g)
-        v1 = v + dv
+        v1 = v.copy()
+        v1[free] += dv
         m1 = meas(apply_vector(skeleton, v1, False))
         e1 = energy(v1, m1)
         if e1 > e0 + 1e-12 * max(e0, 1.0):  # the Jacobian misleads: retake it here
@@ -460,7 +480,7 @@ def learned_model(path: str | None = None) -> LearnedSkeleton:
 
 
 def learned_skeleton(rules: Any, vertices_mm: Any, landmarks_mm: Mapping[str, Any],
-                     model: LearnedSkeleton | None = None, heights: bool = False,
+                     model: LearnedSkeleton | None = None, shifts: str = "bounded",
                      body: Mapping[str, float] | None = None) -> Any:
     """The learned skeleton of a body: the bony measurements :data:`TARGETS` predicted from the
     body's features (:meth:`LearnedSkeleton.predict`), the shape vector fitted to them
@@ -471,13 +491,19 @@ def learned_skeleton(rules: Any, vertices_mm: Any, landmarks_mm: Mapping[str, An
     the model's core features read; without them the model of the surface features alone
     predicts (a little less accurately: README).
 
-    ``heights=False`` (``skeleton.placement = "learned"``, the default placement) applies the
-    bone lengths and breadths only, the vertical shifts set to 0: the shifts match ANSUR's bony
-    heights by moving sub-skeletons against each other (the feet stretched vertically, the
-    femur against the tibia, the ilium stretched, the shoulder girdle moved; with the landmarks
-    and posture on ANSUR's definitions their means are within 10 mm, spreads 8-23 mm), and the
-    knee's has no anatomical equivalent; the six lengths and breadths do not depend on them.
-    ``heights=True`` (``"learned-heights"``) applies the whole vector: ANSUR's bony heights."""
+    ``shifts`` (:data:`SHIFT_MODES`): what becomes of the vector's vertical shifts, which match
+    ANSUR's bony heights by moving sub-skeletons against each other (the feet stretched
+    vertically, the femur against the tibia, the ilium stretched, the shoulder girdle moved);
+    the six lengths and breadths do not depend on them:
+
+    * ``"bounded"`` (``skeleton.placement = "learned"``, the default placement): each shift
+      within :data:`SHIFT_BOUNDS_MM`; where a fitted shift lies beyond its bound it is held at
+      the bound and the rest of the vector is fitted again (the lengths then take up what the
+      shift cannot, e.g. the knee's);
+    * ``"none"`` (``"learned-lengths"``): the lengths and breadths only, the shifts 0;
+    * ``"free"`` (``"learned-heights"``): the whole vector as fitted."""
+    if shifts not in SHIFT_MODES:
+        raise InputError(f"unknown shift mode {shifts!r}: use one of {', '.join(SHIFT_MODES)}")
     mdl = model or learned_model()
     if getattr(rules, "floor_mm", None) is None:
         from dataclasses import replace
@@ -485,12 +511,22 @@ def learned_skeleton(rules: Any, vertices_mm: Any, landmarks_mm: Mapping[str, An
         rules = replace(rules, floor_mm=float(np.asarray(vertices_mm, float)[:, 2].min()))
     m = mdl.predict(body_features(vertices_mm, landmarks_mm, rules), body)
     # the whole vector is fitted and clipped (the lengths and breadths do not depend on the
-    # shifts, but the PCA basis couples them), then the shifts are dropped unless asked for
+    # shifts, but the PCA basis couples them)
     v = mdl.clip(fit_vector(rules, m, tol=PLACEMENT_TOL).v)
-    if not heights:
+    if shifts == "none":
         v = np.r_[v[:N_LOG], np.zeros(len(v) - N_LOG)]
+    elif shifts == "bounded":
+        lo, hi = (np.array([SHIFT_BOUNDS_MM[k][i] for k in SHIFTS]) / SHIFT_UNIT_MM for i in (0, 1))
+        held = np.clip(v[N_LOG:], lo, hi)
+        out = held != v[N_LOG:]
+        if out.any():
+            hold = {N_LOG + i: float(held[i]) for i in np.flatnonzero(out)}
+            v = mdl.clip(fit_vector(rules, m, tol=PLACEMENT_TOL, hold=hold).v)
+            for j, x in hold.items():
+                v[j] = x
+        v[N_LOG:] = np.clip(v[N_LOG:], lo, hi)  # the clip in the PCA basis may move them again
     sk = apply_vector(rules, v)
-    sk.placement = "learned-heights" if heights else "learned"
+    sk.placement = {"bounded": "learned", "none": "learned-lengths", "free": "learned-heights"}[shifts]
     sk.shape_vector = v
     return sk
 

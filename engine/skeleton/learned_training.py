@@ -353,8 +353,10 @@ def model_card(m: Mapping[str, Any]) -> str:
         "heights above the floor), and a skeleton shape space: the vector (log factors on the rule-based "
         "skeleton's six lengths and breadths, four vertical shifts in 100 mm units; PCA basis of the training "
         "subjects' vectors) is fitted to the predicted measurements as to a training subject's measured ones and "
-        "clipped in the PCA basis. The default placement (`learned`) applies the lengths and breadths; "
-        "`learned-heights` also applies the shifts (see Limits). Code: `engine/skeleton/learned.py`; regenerate "
+        "clipped in the PCA basis. The default placement (`learned`) applies the lengths and breadths and the "
+        "shifts within anatomical bounds (feet and ilium +-15-20 mm, shoulder girdle +-30 mm, the knee's joint "
+        "space opened by up to 5 mm and never closed; a shift beyond its bound is held there and the rest of the "
+        "vector refitted); `learned-lengths` leaves the shifts out, `learned-heights` applies them unbounded. Code: `engine/skeleton/learned.py`; regenerate "
         "with `intus train skeleton` (all training-half subjects, 2 worker processes; body fits cached).", "",
         f"**Data**: {m['data']}: US Army personnel, adults 17-58 years, both sexes. **Split**: {m['split']}. "
         f"Trained on {m['subjects']} of the {m['training_half']} training-half subjects ({m['men']} men, "
@@ -387,8 +389,10 @@ def model_card(m: Mapping[str, Any]) -> str:
         "positions elsewhere, bone cross-sections and the spine follow the rules); bony landmarks and heights are "
         "measured in ANSUR's standing posture (`engine.skeleton.shape.ansur_points`); the shifts (feet height, "
         "femur over tibia, ilium height, shoulder girdle) are small beside the rule skeleton now (means within "
-        "10 mm) but the knee shift moves the femur against the tibia, which no anatomy does, so the default "
-        "placement leaves the shifts out and `learned-heights` applies them; vectors are clipped "
+        "10 mm) but the knee shift moves the femur against the tibia, which anatomy allows by a few millimetres "
+        "of joint space only, hence the default's bounds; the arm bones follow ANSUR's arm lengths, longer than "
+        "the Anny bodies' arms of the same stature, so the hand bones reach beyond the body's hands (README); "
+        "vectors are clipped "
         "to 3 training s.d. per PCA component; children or bodies far from the training range get the clipped "
         "correction.", "",
     ])

@@ -793,7 +793,7 @@ def _initial_pose(tree: KinematicTree, jc: JointCentres, g: GenericSkeleton) -> 
 
 
 #: the skeleton placements :func:`place_skeleton` offers
-PLACEMENTS = ("learned", "learned-heights", "rules")
+PLACEMENTS = ("learned", "learned-lengths", "learned-heights", "rules")
 
 
 def place_skeleton(rest_vertices_mm: Any, landmarks: LandmarkSet, generic: GenericSkeleton | None = None,
@@ -804,9 +804,11 @@ def place_skeleton(rest_vertices_mm: Any, landmarks: LandmarkSet, generic: Gener
     (world LPS mm) and the landmark definitions of its topology. ``translation_mm`` is where
     the model-frame origin lies in the world (the default puts both origins together).
     ``skeleton``: ``"learned"`` (default) corrects the rule-based skeleton's bone lengths and
-    breadths by the model learned from ANSUR II (:func:`engine.skeleton.learned.learned_skeleton`);
-    ``"learned-heights"`` also applies its vertical shifts (ANSUR's bony heights, by moving
-    sub-skeletons against each other: the knee's moves the femur against the tibia); ``"rules"``
+    breadths by the model learned from ANSUR II and moves its feet, knees, iliac crests and
+    shoulder girdles vertically within anatomical bounds towards ANSUR's bony heights
+    (:func:`engine.skeleton.learned.learned_skeleton`, ``shifts="bounded"``);
+    ``"learned-lengths"`` applies the lengths and breadths only; ``"learned-heights"`` the
+    vertical shifts without bounds (the knee's moves the femur against the tibia); ``"rules"``
     keeps the rule-based placement described in the module docstring. ``model_path``: a
     learned skeleton trained by ``intus train skeleton`` (``learned_skeleton.npz``) instead of
     the shipped one. ``body``: the body's own measurements and sex
@@ -819,11 +821,12 @@ def place_skeleton(rest_vertices_mm: Any, landmarks: LandmarkSet, generic: Gener
     skin = landmarks.as_dict(v)
     sk = _place_rules(v, skin, g, translation_mm, ik_iterations)
     sk.floor_mm = float(v[:, 2].min())
-    if skeleton in ("learned", "learned-heights"):
+    if skeleton != "rules":
         from .learned import learned_model, learned_skeleton
 
+        shifts = {"learned": "bounded", "learned-lengths": "none", "learned-heights": "free"}[skeleton]
         sk = learned_skeleton(sk, v, skin, learned_model(str(model_path)) if model_path else None,
-                              heights=skeleton == "learned-heights", body=body)
+                              shifts=shifts, body=body)
     return sk
 
 

@@ -154,7 +154,8 @@ SKELETON = ChoiceSetting(
     "skeleton", "Skeleton placement",
     help="Learned from ANSUR II (default) or the rule-based placement it corrects", default="learned",
     choices=(("learned", "learned from ANSUR II"),
-             ("learned-heights", "learned, with its vertical shifts (ANSUR's bony heights; not anatomical)"),
+             ("learned-lengths", "learned bone lengths and breadths only (no vertical shifts)"),
+             ("learned-heights", "learned, with unbounded vertical shifts (ANSUR's bony heights; not anatomical)"),
              ("rules", "rule-based placement")))
 
 

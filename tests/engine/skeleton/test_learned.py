@@ -9,8 +9,10 @@ import torch
 
 from intus.engine.errors import InputError
 from intus.engine.skeleton.landmarks import anny_landmarks
-from intus.engine.skeleton.learned import (CORE, FEATURES, N_LOG, SHIFT_UNIT_MM, TARGETS, VECTOR, LearnedSkeleton,
-                                           apply_vector, body_features, fit_vector, learned_model, measurements)
+from intus.engine.skeleton.learned import (CORE, FEATURES, N_LOG, SHIFT_BOUNDS_MM, SHIFT_UNIT_MM, TARGETS, VECTOR,
+                                           LearnedSkeleton, apply_vector, body_features, fit_vector, learned_model,
+                                           learned_skeleton, measurements)
+from intus.engine.skeleton.shape import SHIFTS
 from intus.engine.skeleton.learned_training import train_skeleton
 from intus.engine.skeleton.placement import place_skeleton
 
@@ -45,6 +47,26 @@ def test_vector_fit_recovers_a_known_vector_from_its_own_measurements(body, v0):
     np.testing.assert_allclose(fit.v[:N_LOG], v0[:N_LOG], atol=5e-4)
     np.testing.assert_allclose(fit.v[N_LOG:] * SHIFT_UNIT_MM, v0[N_LOG:] * SHIFT_UNIT_MM, atol=0.3)  # mm
     assert np.abs(fit.residual_mm).max() < 0.1
+
+
+def test_vector_fit_holds_components_and_fits_the_others(body):
+    """A held shift stays at its value; the lengths and breadths (which no shift changes) are
+    still recovered, and the heights the held shift cannot reach are left as residuals."""
+    _, rules = body
+    v0 = np.array([0.05, -0.08, 0.1, 0.2, -0.05, 0.07, -0.1, 0.12, 0.1, 0.1])
+    target = measurements(apply_vector(rules, v0))
+    knee = N_LOG + SHIFTS.index("knee")
+    fit = fit_vector(rules, target, hold={knee: 0.05})
+    assert fit.converged and fit.v[knee] == 0.05
+    np.testing.assert_allclose(fit.v[:N_LOG], v0[:N_LOG], atol=1e-2)
+    # 7 mm of the knee's 12 are missing above the knee: the fit spreads them over the leg's
+    # lengths and heights (each a few mm) instead of leaving them on one; the arm and the
+    # breadths, which the knee does not touch, are recovered
+    assert np.abs(fit.residual_mm[2:N_LOG]).max() < 0.05
+    legs = [TARGETS.index(k) for k in ("femur", "tibia", "lateralfemoralepicondyleheight", "trochanterionheight")]
+    assert np.all(np.abs(fit.residual_mm[legs]) > 0.5) and np.abs(fit.residual_mm).max() < 5.0
+    free = fit_vector(rules, target)
+    assert np.abs(free.residual_mm).max() < 0.1 and abs(free.v[knee] - 0.12) < 0.01
 
 
 def test_vector_changes_the_skeleton_measurements_by_its_factors(body):
@@ -85,21 +107,45 @@ def test_default_placement_is_the_shipped_learned_model(anny, body):
     assert x.shape == (len(FEATURES),) and np.all(np.isfinite(x))
     predicted = learned_model().predict(x)
     assert predicted.shape == (len(TARGETS),)
-    n = N_LOG  # the default applies the lengths and breadths, not the vertical shifts
-    assert np.all(sk.shape_vector[n:] == 0.0)
+    n = N_LOG
+    lo, hi = (np.array([SHIFT_BOUNDS_MM[k][i] for k in SHIFTS]) / SHIFT_UNIT_MM for i in (0, 1))
+    assert np.all((sk.shape_vector[n:] >= lo - 1e-12) & (sk.shape_vector[n:] <= hi + 1e-12))  # within the bounds
     np.testing.assert_allclose(measurements(sk), measurements(apply_vector(rules, sk.shape_vector)))
     # the placement is the vector fitted to the predicted measurements, clipped in the training
     # vectors' PCA basis
     mdl = learned_model()
     fit = fit_vector(rules, predicted)
     assert fit.converged
-    np.testing.assert_allclose(sk.shape_vector[:n], mdl.clip(fit.v)[:n], atol=1e-3)
-    # "learned-heights" applies the whole clipped vector: the same lengths and breadths
+    free = mdl.clip(fit.v)
+    # "learned-heights" applies the whole clipped vector, "learned-lengths" its lengths and breadths only
     hk = place_skeleton(v, lms, skeleton="learned-heights")
-    assert hk.placement == "learned-heights"
-    np.testing.assert_allclose(hk.shape_vector, mdl.clip(fit.v), atol=1e-3)
-    np.testing.assert_allclose(measurements(hk)[:n], measurements(sk)[:n], atol=0.5)
-    assert np.abs(measurements(hk)[n:] - measurements(sk)[n:]).max() > 5.0
+    lk = place_skeleton(v, lms, skeleton="learned-lengths")
+    assert hk.placement == "learned-heights" and lk.placement == "learned-lengths"
+    np.testing.assert_allclose(hk.shape_vector, free, atol=1e-3)
+    np.testing.assert_allclose(lk.shape_vector[:n], free[:n], atol=1e-3)
+    assert np.all(lk.shape_vector[n:] == 0.0)
+    np.testing.assert_allclose(measurements(hk)[:n], measurements(lk)[:n], atol=0.5)
+    assert np.abs(measurements(hk)[n:] - measurements(lk)[n:]).max() > 5.0
+    # within the bounds the default is the free vector; a shift beyond its bound sits at the bound
+    inside = (free[n:] >= lo) & (free[n:] <= hi)
+    if inside.all():
+        np.testing.assert_allclose(sk.shape_vector, free, atol=1e-3)
+    else:
+        np.testing.assert_allclose(sk.shape_vector[n:][~inside], np.clip(free[n:], lo, hi)[~inside])
+    # tight bounds (a model-free check of the mechanism): every shift held, the lengths unchanged
+    from intus.engine.skeleton import learned as learned_mod
+
+    saved = dict(SHIFT_BOUNDS_MM)
+    try:
+        learned_mod.SHIFT_BOUNDS_MM.update({k: (-0.5, 0.5) for k in SHIFTS})
+        tight = learned_skeleton(rules, v, lms.as_dict(v), mdl)
+    finally:
+        learned_mod.SHIFT_BOUNDS_MM.update(saved)
+    assert np.all(np.abs(tight.shape_vector[n:]) <= 0.5 / SHIFT_UNIT_MM + 1e-12)
+    assert np.abs(free[n:]).max() * SHIFT_UNIT_MM > 0.5  # so the bounds did bite
+    # the arm and the breadths as without shifts; the leg lengths take up some of the heights
+    np.testing.assert_allclose(measurements(tight)[2:n], measurements(lk)[2:n], atol=0.5)
+    np.testing.assert_allclose(measurements(tight)[:2], measurements(lk)[:2], atol=8.0)
     # the rules leave the forearm ~60 mm short of ANSUR's (README): the learned model lengthens it
     assert measurements(sk)[3] > measurements(rules)[3] + 20.0
     # the bones follow the skeleton's tree: same meshes, posed where the stretched bones are
