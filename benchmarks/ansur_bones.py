@@ -11,7 +11,7 @@ at random, sexes in their ANSUR proportions; the learned skeleton was trained on
    lengths. The Anny phenotype (muscle, weight, height, proportions; gender from the recorded
    sex, age an adult 30 years) by least squares on a cubic surrogate of Anny's measurements
    (``--samples`` Sobol samples per sex, cached in ``$INTUS_CACHE_DIR/ansur``), then
-   Gauss-Newton steps on the real Anny body with its bust, waist and hip changes until every
+   Gauss-Newton steps on the real Anny body with its girth changes until every
    measurement is within tolerance (residuals printed before and after).
 2. **Intus, learned** (the default of :func:`engine.skeleton.placement.place_skeleton`): the
    rule-based skeleton corrected by the regressor learned from the training half
@@ -30,6 +30,12 @@ at random, sexes in their ANSUR proportions; the learned skeleton was trained on
 
 Prints and writes (``benchmarks/results/ansur_bones.json``) the mean absolute error (mm) per
 quantity, the mean signed errors, the correlations, the body-fit residuals and timings.
+
+``--arm``: the bodies are fitted to the sleeve outseam too (:data:`engine.skeleton.ansur.ARM_INPUTS`:
+Anny's arms are shorter than the soldiers'), the regression gets it as well (and the five-input
+regression is a row of its own); give ``--model`` a learned skeleton trained with ``arm=true``.
+Written to ``benchmarks/results/ansur_bones_arm.json``. Both report where the bony radial styloid
+lies against the skin's (does the hand stay in the body's hand).
 """
 from __future__ import annotations
 
@@ -92,29 +98,29 @@ def load_rich_model(cache: Path, train_rows: dict, fit, features):
     return fit(x, z["truth"], z["v"], cv["alpha"], n_core=n_core, scale=cv["scale"])
 
 
-def bodies_path(samples: int, seed: int) -> Path:
+def bodies_path(samples: int, seed: int, arm: bool = False) -> Path:
     from intus.engine.paths import cache_dir
 
     import hashlib
 
-    from intus.engine.skeleton.ansur import LOCAL, TOLERANCE
+    from intus.engine.skeleton.ansur import fit_setting
 
-    digest = hashlib.sha1(repr((LOCAL, TOLERANCE)).encode()).hexdigest()[:8]
+    digest = hashlib.sha1(repr(fit_setting(arm)).encode()).hexdigest()[:8]
     return cache_dir() / "ansur" / f"bodies_fit_n{samples}_s{seed}_{digest}.npz"
 
 
-def load_bodies(samples: int, seed: int) -> dict:
+def load_bodies(samples: int, seed: int, arm: bool = False) -> dict:
     """Held-out subjects' fitted bodies saved by ``--bodies-only`` (id -> (BodyFit without the
     surface, seconds the fit took)), or {} when none match the body fit's settings."""
-    from intus.engine.skeleton.ansur import FREE, LOCAL, TOLERANCE, BodyFit
+    from intus.engine.skeleton.ansur import ARM_LOCAL, FREE, LOCAL, BodyFit, fit_inputs, fit_setting
 
-    f = bodies_path(samples, seed)
+    f = bodies_path(samples, seed, arm)
     if not f.is_file():
         return {}
     z = np.load(f, allow_pickle=False)
-    if str(z["settings"]) != repr((LOCAL, TOLERANCE)):
+    if str(z["settings"]) != repr(fit_setting(arm)):
         return {}
-    nx, nl, ni = len(FREE), len(LOCAL), 5
+    nx, nl, ni = len(FREE), len(LOCAL) + (len(ARM_LOCAL) if arm else 0), len(fit_inputs(arm))
     out = {}
     for i, b in zip(z["ids"], z["body"]):
         out[int(i)] = (BodyFit(b[:nx], b[nx:nx + nl], {}, b[nx + nl:nx + nl + ni], b[nx + nl + ni:nx + nl + 2 * ni],
@@ -122,19 +128,19 @@ def load_bodies(samples: int, seed: int) -> dict:
     return out
 
 
-def save_bodies(samples: int, seed: int, ids: list, body: list) -> None:
+def save_bodies(samples: int, seed: int, ids: list, body: list, arm: bool = False) -> None:
     from intus.engine.atomic import write_npz_atomic
-    from intus.engine.skeleton.ansur import LOCAL, TOLERANCE
+    from intus.engine.skeleton.ansur import fit_setting
 
-    old = load_bodies(samples, seed)
+    old = load_bodies(samples, seed, arm)
     keep = [(i, b) for i, b in zip(ids, body)]
-    f = bodies_path(samples, seed)
+    f = bodies_path(samples, seed, arm)
     if old:
         z = np.load(f, allow_pickle=False)
         have = set(ids)
         keep += [(int(i), b) for i, b in zip(z["ids"], z["body"]) if int(i) not in have]
     write_npz_atomic(f, ids=np.array([k[0] for k in keep]), body=np.array([k[1] for k in keep]),
-                     settings=np.array(repr((LOCAL, TOLERANCE))))
+                     settings=np.array(repr(fit_setting(arm))))
 
 
 def evaluate_subjects(job: tuple) -> dict[str, list]:
@@ -144,7 +150,7 @@ def evaluate_subjects(job: tuple) -> dict[str, list]:
     os.environ.setdefault("INTUS_ANNY_CACHE_DIR", str(Path.home() / ".cache" / "intus" / "anny"))
     from intus.engine.body.model import cpu_fit_mode
     from intus.engine.paths import cache_dir
-    from intus.engine.skeleton.ansur import INPUTS, QUANTITIES, ansur_inputs, fit_body, fit_model, surrogate
+    from intus.engine.skeleton.ansur import QUANTITIES, ansur_inputs, fit_body, fit_inputs, fit_model, surrogate
     from intus.engine.skeleton.landmarks import anny_landmarks
     from intus.engine.skeleton.learned import (N_LOG, PLACEMENT_TOL, SHIFT_UNIT_MM, apply_vector, body_features, core_features, fit_vector,
                                                learned_model, learned_skeleton)
@@ -153,11 +159,12 @@ def evaluate_subjects(job: tuple) -> dict[str, list]:
 
     import torch
 
-    subset, samples, seed, rich, bodies_only, model_path, other_path = job
-    model, lms, g = fit_model(), anny_landmarks(), generic_skeleton()
+    subset, samples, seed, rich, bodies_only, model_path, other_path, arm = job
+    inputs = fit_inputs(arm)
+    model, lms, g = fit_model(arm), anny_landmarks(), generic_skeleton()
     learned = None if bodies_only else learned_model(model_path)
     other = learned_model(other_path) if other_path and not bodies_only else None
-    cached = load_bodies(samples, seed)
+    cached = load_bodies(samples, seed, arm)
     out: dict[str, list] = {k: [] for k in ("pl", "ph", "pr", "pg", "fr", "fr0", "prich", "t_rules", "t_learned", "t_body",
                                             "n_eval", "conv", "c_learned", "ids", "body", "pother", "wrist", "psurf",
                                             "praw", "shifts", "pn")}
@@ -172,7 +179,7 @@ def evaluate_subjects(job: tuple) -> dict[str, list]:
                     o = model(model.shape_from_dict(body.phenotype(r["sex"])), model.zero_pose())
                 body.vertices, body.joints = o.vertices[0].double().numpy(), o.joints[0].double().numpy()
             else:
-                body = fit_body(model, surs[r["sex"]], r["sex"], ansur_inputs(r))
+                body = fit_body(model, surs[r["sex"]], r["sex"], ansur_inputs(r, inputs), arm=arm)
                 dt = time.perf_counter() - tz
             out["t_body"].append(dt)
             out["ids"].append(r["id"])
@@ -185,13 +192,13 @@ def evaluate_subjects(job: tuple) -> dict[str, list]:
             out["conv"].append(body.converged)
             if bodies_only:
                 if (i + 1) % 10 == 0 or i + 1 == len(subset):  # saved as it goes: a stopped run keeps its bodies
-                    save_bodies(samples, seed, out["ids"], out["body"])
+                    save_bodies(samples, seed, out["ids"], out["body"], arm)
                 continue
             ta, ca = time.perf_counter(), time.process_time()
             rules = place_skeleton(verts, lms, g, skeleton="rules")
             tb = time.perf_counter()
             # the body's own measurements (what it measures: the inputs plus the fit's residuals) and sex
-            meas = {**dict(zip(INPUTS, np.array([ansur_inputs(r)[k] for k in INPUTS]) + body.residual)),
+            meas = {**dict(zip(inputs, np.array([ansur_inputs(r, inputs)[k] for k in inputs]) + body.residual)),
                     "female": float(r["sex"] == "F")}
             sk = learned_skeleton(rules, verts, lms.as_dict(verts), learned, body=meas)  # = place_skeleton's default
             tc, cc = time.perf_counter(), time.process_time()
@@ -248,13 +255,16 @@ def main(argv: list[str] | None = None) -> int:
                     help="evaluate only the subjects whose bodies a --bodies-only run saved")
     ap.add_argument("--bodies-only", action="store_true",
                     help="only fit the subjects' bodies and save them (in the cache) for a later run")
+    ap.add_argument("--arm", action="store_true",
+                    help="fit the bodies to the sleeve outseam too (engine.skeleton.ansur.ARM_INPUTS); the regression "
+                         "gets it as well; results in ansur_bones_arm.json (use a --model trained with arm=true)")
     args = ap.parse_args(argv)
     import os
 
     os.environ.setdefault("INTUS_ANNY_CACHE_DIR", str(Path.home() / ".cache" / "intus" / "anny"))
     from intus.engine.body.model import cpu_fit_mode
     from intus.engine.paths import cache_dir
-    from intus.engine.skeleton.ansur import (INPUTS, QUANTITIES, ansur_inputs, ansur_truth, fit_body, fit_model,
+    from intus.engine.skeleton.ansur import (INPUTS, QUANTITIES, ansur_inputs, ansur_truth, fit_body, fit_inputs, fit_model,
                                              load_ansur, poly_features, split, surrogate)
     from intus.engine.skeleton.landmarks import anny_landmarks
     from intus.engine.skeleton.learned import FEATURES, MODEL_PATH, SHIFT_BOUNDS_MM, _fit, body_measurements
@@ -262,6 +272,7 @@ def main(argv: list[str] | None = None) -> int:
     from intus.engine.skeleton.shape import HEIGHTS, SHIFTS
 
     t_start = time.perf_counter()
+    ins = fit_inputs(args.arm)
     rows = load_ansur()
     train, test = split(rows)
     rng = np.random.default_rng(args.seed)
@@ -271,14 +282,14 @@ def main(argv: list[str] | None = None) -> int:
     # random sample of the subset; --cached-only evaluates those
     subset = [subset[i] for i in np.random.default_rng(args.seed + 1).permutation(len(subset))]
     if args.cached_only and not args.bodies_only:
-        have = load_bodies(args.samples, args.seed)
+        have = load_bodies(args.samples, args.seed, args.arm)
         subset = [r for r in subset if r["id"] in have]
     n_m, n_f = sum(r["sex"] == "M" for r in subset), sum(r["sex"] == "F" for r in subset)
     print(f"ANSUR II: {len(rows)} subjects; regression trained on {len(train)} (even ids); "
           f"evaluated on {len(subset)} of the {len(test)} held out (odd ids; {n_m} M, {n_f} F)")
 
     def design(rs: list[dict], extra: tuple[str, ...] = ()) -> np.ndarray:
-        x = np.array([[ansur_inputs(r)[k] for k in INPUTS] + [1.0 if r["sex"] == "F" else 0.0]
+        x = np.array([[ansur_inputs(r, ins)[k] for k in ins] + [1.0 if r["sex"] == "F" else 0.0]
                       + [float(r[k]) for k in extra] for r in rs])
         return np.c_[np.ones(len(x)), x]
 
@@ -288,10 +299,13 @@ def main(argv: list[str] | None = None) -> int:
     y_train = all_truth(train)
     truth = all_truth(subset)
     pred_lin = design(subset) @ np.linalg.lstsq(design(train), y_train, rcond=None)[0]
+    five = lambda rs: np.c_[np.ones(len(rs)), [[ansur_inputs(r)[k] for k in INPUTS] + [float(r["sex"] == "F")]  # noqa: E731
+                                               for r in rs]]
+    pred_lin5 = five(subset) @ np.linalg.lstsq(five(train), y_train, rcond=None)[0]
     pred_lin_rich = design(subset, RICH) @ np.linalg.lstsq(design(train, RICH), y_train, rcond=None)[0]
-    rich = load_rich_model(Path(os.environ.get("RICH_DIR", cache_dir() / "ansur")), {r["id"]: r for r in train}, _fit, FEATURES)
+    rich = None if args.arm else load_rich_model(Path(os.environ.get("RICH_DIR", cache_dir() / "ansur")), {r["id"]: r for r in train}, _fit, FEATURES)
 
-    model = fit_model()
+    model = fit_model(args.arm)
     lms = anny_landmarks()
     g = generic_skeleton()
     cache = cache_dir() / "ansur"
@@ -304,7 +318,7 @@ def main(argv: list[str] | None = None) -> int:
             rms = np.sqrt(((poly_features(sur["x"][ok]) @ sur["coef"] - sur["y"][ok]) ** 2).mean(0))
             print(f"  surrogate {sex}: in-sample rms " + ", ".join(f"{k} {v:.1f}" for k, v in zip(INPUTS, rms)))
     bounds = np.linspace(0, len(subset), args.workers + 1).round().astype(int)
-    jobs = [(subset[a:b], args.samples, args.seed, rich, args.bodies_only, args.model, args.other_model)
+    jobs = [(subset[a:b], args.samples, args.seed, rich, args.bodies_only, args.model, args.other_model, args.arm)
             for a, b in zip(bounds[:-1], bounds[1:])]
     if args.workers > 1:
         import multiprocessing as mp
@@ -315,9 +329,9 @@ def main(argv: list[str] | None = None) -> int:
     else:
         parts = [evaluate_subjects(j) for j in jobs]
     res = {k: [x for p in parts for x in p[k]] for k in parts[0]}
-    save_bodies(args.samples, args.seed, res["ids"], res["body"])
+    save_bodies(args.samples, args.seed, res["ids"], res["body"], args.arm)
     if args.bodies_only:
-        print(f"{len(res['ids'])} fitted bodies saved in {bodies_path(args.samples, args.seed)}")
+        print(f"{len(res['ids'])} fitted bodies saved in {bodies_path(args.samples, args.seed, args.arm)}")
         return 0
     pl, pr, pg, fr, fr0, prich = (res[k] for k in ("pl", "pr", "pg", "fr", "fr0", "prich"))
     t_rules, t_learned, t_body, n_eval, conv = (res[k] for k in ("t_rules", "t_learned", "t_body", "n_eval", "conv"))
@@ -325,7 +339,7 @@ def main(argv: list[str] | None = None) -> int:
     quiet, quiet_cpu, quiet_meas = [], [], []
     with cpu_fit_mode(1):
         for r in subset[:10]:
-            body = fit_body(model, surs[r["sex"]], r["sex"], ansur_inputs(r))
+            body = fit_body(model, surs[r["sex"]], r["sex"], ansur_inputs(r, ins), arm=args.arm)
             ta, ca = time.perf_counter(), time.process_time()
             place_skeleton(body.vertices, lms, g, model_path=args.model,
                            body={**body.measurements, "female": float(r["sex"] == "F")})
@@ -346,11 +360,13 @@ def main(argv: list[str] | None = None) -> int:
                ("linear regression", pred_lin), ("Anny rig joints", pred_rig)]
     if args.other_model:
         methods += [("learned, other model", np.array(res["pother"]))]
+    if args.arm:
+        methods += [("linear regression from the five inputs (no outseam)", pred_lin5)]
     if rich is not None:
         methods += [("learned + more inputs", np.array(prich)), ("regression + more inputs", pred_lin_rich)]
     print()
     print("Body fit to external measurements, mean absolute residual (mm; kg), surrogate start -> exact steps: "
-          + ", ".join(f"{k} {a:.1f} -> {b:.1f}" for k, a, b in zip(INPUTS, np.nanmean(np.abs(fit_res0), 0),
+          + ", ".join(f"{k} {a:.1f} -> {b:.1f}" for k, a, b in zip(ins, np.nanmean(np.abs(fit_res0), 0),
                                                                    np.nanmean(np.abs(fit_res), 0))))
     print(f"  within tolerance for {np.mean(conv):.0%} of the subjects; {np.mean(n_eval):.1f} body evaluations, "
           f"{np.mean(t_body):.2f} s per subject")
@@ -408,9 +424,10 @@ def main(argv: list[str] | None = None) -> int:
                                 **{k: {"mean": float(a), "sd": float(b), "p5": float(c), "p95": float(d)} for k, a, b, c, d in
                                    zip(SHIFTS, sh.mean(0), sh.std(0), np.percentile(sh, 5, 0), np.percentile(sh, 95, 0))}},
         "shift_bounds_mm": {k: list(v) for k, v in SHIFT_BOUNDS_MM.items()},
-        "body_fit_mean_abs_residual": dict(zip(INPUTS, map(float, np.nanmean(np.abs(fit_res), 0)))),
-        "body_fit_median_abs_residual": dict(zip(INPUTS, map(float, np.nanmedian(np.abs(fit_res), 0)))),
-        "body_fit_surrogate_start_mean_abs_residual": dict(zip(INPUTS, map(float, np.nanmean(np.abs(fit_res0), 0)))),
+        "body_fit_inputs": list(ins),
+        "body_fit_mean_abs_residual": dict(zip(ins, map(float, np.nanmean(np.abs(fit_res), 0)))),
+        "body_fit_median_abs_residual": dict(zip(ins, map(float, np.nanmedian(np.abs(fit_res), 0)))),
+        "body_fit_surrogate_start_mean_abs_residual": dict(zip(ins, map(float, np.nanmean(np.abs(fit_res0), 0)))),
         "body_fit_within_tolerance": float(np.mean(conv)), "body_fit_evaluations_mean": float(np.mean(n_eval)),
         "body_fit_s_mean": float(np.mean(t_body)),
         "ansur_mean_mm": dict(zip(names, map(float, truth.mean(0)))),
@@ -436,7 +453,7 @@ def main(argv: list[str] | None = None) -> int:
                           "without other jobs on the cores",
         "surrogate_s": float(t_sur), "total_s": float(total),
     }
-    write_result("ansur_bones", numbers, settings=vars(args))
+    write_result("ansur_bones_arm" if args.arm else "ansur_bones", numbers, settings=vars(args))
     return 0
 
 

@@ -13,8 +13,10 @@ polynomial surrogate of :func:`engine.body.measure.measure_model` (:func:`surrog
 once per sex on Sobol samples of the phenotype and cached), then :func:`fit_body` takes
 Gauss-Newton steps on the real Anny body (:func:`body_measurements`), with Anny's bust, waist,
 hip, thigh, upper-arm and calf changes (:data:`LOCAL`) freed as well, until every measurement
-is within :data:`TOLERANCE` (mean absolute girth residuals fall from 20-29 mm to about 1 mm). All lengths
-in mm, weight in kg.
+is within :data:`TOLERANCE` (mean absolute girth residuals fall from 20-29 mm to about 1 mm). With
+``arm=True`` the fit also matches the sleeve outseam (:data:`ARM_INPUTS`) with Anny's arm-length
+changes (:data:`ARM_LOCAL`): Anny's arms are shorter than the soldiers' of the same stature. All
+lengths in mm, weight in kg.
 """
 from __future__ import annotations
 
@@ -32,11 +34,17 @@ from numpy.typing import NDArray
 #: thigh circumference (at the gluteal furrow) and hip breadth (standing, legs together) are
 #: left out: Anny's A-pose and its thigh level do not measure the same thing
 INPUTS = ("stature", "weightkg", "chestcircumference", "waistcircumference", "buttockcircumference")
+#: the outside measurements of the extended body fit (``arm=True``): :data:`INPUTS` and ANSUR's
+#: sleeve outseam (acromion to wrist along the outside of the arm, mm), measured on the body as
+#: :func:`skin_arm_mm`. Anny's arms are shorter than ANSUR's people of the same stature (the
+#: rule skeleton's acromion -> radial styloid falls ~90 mm short of ANSUR's bony arm, the skin's
+#: polyline ~85 mm short of their outseam), so a body fitted to :data:`INPUTS` alone has short arms
+ARM_INPUTS = INPUTS + ("sleeveoutseam",)
 #: the bony quantities (names of :meth:`SubjectSkeleton.measurements_mm`)
 QUANTITIES = ("femur", "tibia", "humerus", "forearm", "biacromial", "bicristal")
 #: residual scales of the body fit (mm; kg for weight)
 SIGMA = {"stature": 5.0, "weightkg": 1.5, "chestcircumference": 15.0, "waistcircumference": 15.0,
-         "buttockcircumference": 15.0}
+         "buttockcircumference": 15.0, "sleeveoutseam": 10.0}
 #: the phenotype parameters the body fit frees (each in [0, 1])
 FREE = ("muscle", "weight", "height", "proportions")
 #: the adult age (years) of every fitted body
@@ -65,11 +73,31 @@ def ansur_targets(row: dict) -> NDArray[np.float64]:
     return np.array([t[q] for q in QUANTITIES] + [float(row[h]) for h in HEIGHTS])
 
 
-def ansur_inputs(row: dict) -> dict[str, float]:
-    """The outside measurements of :data:`INPUTS` (mm; weight in kg)."""
-    out = {k: float(row[k]) for k in INPUTS}
+def ansur_inputs(row: dict, inputs: tuple[str, ...] = INPUTS) -> dict[str, float]:
+    """The outside measurements ``inputs`` (default :data:`INPUTS`; mm, weight in kg)."""
+    out = {k: float(row[k]) for k in inputs}
     out["weightkg"] /= 10.0  # ANSUR records weight in 0.1 kg
     return out
+
+
+def skin_arm_mm(vertices_mm: Any, landmarks: Any = None) -> float:
+    """The arm's outside length of an Anny surface (rest pose, world LPS mm): the right arm's
+    skin acromion -> lateral humeral epicondyle -> radial styloid (the polyline along the arm's
+    outside, as ANSUR's sleeve outseam runs; mm). ``landmarks``: a
+    :class:`~engine.skeleton.landmarks.LandmarkSet` (default Anny's)."""
+    from .landmarks import anny_landmarks
+
+    return arm_polyline_mm((landmarks or anny_landmarks()).as_dict(np.asarray(vertices_mm, float)))
+
+
+def arm_polyline_mm(skin: Any) -> float:
+    """:func:`skin_arm_mm` of skin landmarks ``{name: (3,) mm}`` already taken (NaN without
+    the right arm's acromion, lateral epicondyle and radial styloid)."""
+    try:
+        a, e, w = (np.asarray(skin[k], float) for k in ("acromion.R", "humeral_epicondyle_lat.R", "radial_styloid.R"))
+    except KeyError:
+        return float("nan")
+    return float(np.linalg.norm(e - a) + np.linalg.norm(w - e))
 
 
 def load_ansur(data: str | Path | None = None) -> list[dict]:
@@ -114,17 +142,33 @@ def phenotype(sex: str, x: Any) -> dict[str, float]:
 #: average); with them, 25 of 30 of those failures converged in the same number of steps.
 LOCAL = ("measure-bust-circ-incr", "measure-waist-circ-incr", "measure-hips-circ-incr",
          "measure-thigh-circ-incr", "measure-upperarm-circ-incr", "measure-calf-circ-incr")
+#: Anny's arm-length changes the extended fit (``arm=True``) frees beside :data:`LOCAL`
+#: (each +-1 lengthens the skin's upper arm by +70 / -48 mm, the forearm by +65 / -44 mm)
+ARM_LOCAL = ("measure-upperarm-length-incr", "measure-lowerarm-length-incr")
 #: tolerances of the exact body fit (mm; kg for weight): it stops when every residual is within
 TOLERANCE = {"stature": 1.0, "weightkg": 0.3, "chestcircumference": 2.0, "waistcircumference": 2.0,
-             "buttockcircumference": 2.0}
+             "buttockcircumference": 2.0, "sleeveoutseam": 2.0}
 
 
-@lru_cache(maxsize=1)
-def fit_model() -> Any:
-    """The Anny body model with the :data:`LOCAL` changes (shared; ~10 s to build once)."""
+def fit_inputs(arm: bool = False) -> tuple[str, ...]:
+    """What a body fit matches: :data:`INPUTS`, or :data:`ARM_INPUTS` with ``arm``."""
+    return ARM_INPUTS if arm else INPUTS
+
+
+def fit_setting(arm: bool = False) -> tuple:
+    """What a body fit's result depends on besides the subject (for cache keys; the plain
+    fit's as its caches were first keyed)."""
+    tol = {k: TOLERANCE[k] for k in fit_inputs(arm)}
+    return (LOCAL + ARM_LOCAL, ARM_INPUTS, tol) if arm else (LOCAL, tol)
+
+
+@lru_cache(maxsize=2)
+def fit_model(arm: bool = False) -> Any:
+    """The Anny body model with the :data:`LOCAL` changes (and :data:`ARM_LOCAL` with ``arm``;
+    shared; ~10 s to build once)."""
     from ..body.anny_model import AnnyModel
 
-    return AnnyModel(list(LOCAL))
+    return AnnyModel(list(LOCAL + ARM_LOCAL) if arm else list(LOCAL))
 
 
 def ansur_named(m: Any) -> dict[str, float]:
@@ -134,21 +178,27 @@ def ansur_named(m: Any) -> dict[str, float]:
             "waistcircumference": m.waist_mm or np.nan, "buttockcircumference": m.hip_mm or np.nan}
 
 
-def body_measurements(model: Any, phen: dict[str, float], surface: bool = True
+def body_measurements(model: Any, phen: dict[str, float], surface: bool = True, arm: bool = False
                       ) -> tuple[dict[str, float], NDArray | None, NDArray | None]:
-    """ANSUR-named measurements of an Anny body (:data:`INPUTS`; rest pose), its zero-pose
-    vertices (world LPS mm) and joints (mm) (None, None with ``surface=False``: faster)."""
+    """ANSUR-named measurements of an Anny body (:data:`INPUTS`, and with ``arm`` the sleeve
+    outseam as :func:`skin_arm_mm`; rest pose), its zero-pose vertices (world LPS mm) and joints
+    (mm) (None, None with ``surface=False``: faster)."""
     import torch
 
     from ..body.measure import measure_model
 
     shape = model.shape_from_dict(phen)
     meas = ansur_named(measure_model(model, shape))
-    if not surface:
+    if not surface and not arm:
         return meas, None, None
     with torch.no_grad():
         out = model(shape, model.zero_pose())
-    return meas, out.vertices[0].double().numpy(), out.joints[0].double().numpy()
+    verts = out.vertices[0].double().numpy()
+    if arm:
+        meas["sleeveoutseam"] = skin_arm_mm(verts)
+    if not surface:
+        return meas, None, None
+    return meas, verts, out.joints[0].double().numpy()
 
 
 def poly_features(x: NDArray, degree: int = 3) -> NDArray[np.float64]:
@@ -233,7 +283,9 @@ class BodyFit:
     converged: bool
 
     def phenotype(self, sex: str) -> dict[str, float]:
-        return {**phenotype(sex, self.x), **dict(zip(LOCAL, self.local.tolist()))}
+        """Anny's shape parameters of the fit (the local changes: :data:`LOCAL`, then
+        :data:`ARM_LOCAL` for a fit with ``arm``)."""
+        return {**phenotype(sex, self.x), **dict(zip(LOCAL + ARM_LOCAL, self.local.tolist()))}
 
 
 def _surrogate_jacobian(sur: dict, x: NDArray, h: float = 1e-4) -> NDArray[np.float64]:
@@ -243,7 +295,7 @@ def _surrogate_jacobian(sur: dict, x: NDArray, h: float = 1e-4) -> NDArray[np.fl
 
 
 def fit_body(model: Any, sur: dict, sex: str, target: dict[str, float], max_evaluations: int = 16,
-             local_sd: float = 0.5) -> BodyFit:
+             local_sd: float = 0.5, arm: bool = False) -> BodyFit:
     """The Anny body (``model`` with the :data:`LOCAL` changes: :func:`fit_model`; a model
     without them has its phenotype refined only) whose own
     measurements (:func:`body_measurements`, i.e. :func:`engine.body.measure.measure_model`:
@@ -256,13 +308,21 @@ def fit_body(model: Any, sur: dict, sex: str, target: dict[str, float], max_eval
     is the surrogate's for the phenotype and a forward difference (step 0.25) for the local
     changes (once per surrogate, at the mid phenotype), updated by Broyden's rank-one formula after each step. One real
     body evaluation per step; stops when every residual is within :data:`TOLERANCE` (or
-    after ``max_evaluations``; ``converged`` says which). Deterministic."""
+    after ``max_evaluations``; ``converged`` says which). Deterministic.
+
+    ``arm`` (``model``: :func:`fit_model` ``(arm=True)``): the sleeve outseam is matched too
+    (:data:`ARM_INPUTS`, the body's as :func:`skin_arm_mm`), with Anny's arm-length changes
+    (:data:`ARM_LOCAL`) freed; the surrogate knows the five :data:`INPUTS` only, so the
+    outseam's row of the Jacobian starts as a forward difference at the mid phenotype (once per
+    surrogate)."""
     from scipy.optimize import lsq_linear
 
-    t = np.array([target[k] for k in INPUTS])
-    tol = np.array([TOLERANCE[k] for k in INPUTS])
-    local = [n for n in LOCAL if n in model.shape_names]  # none on a model without local changes
-    nx, nl = len(FREE), len(local)
+    inputs = fit_inputs(arm)
+    t = np.array([target[k] for k in inputs])
+    tol = np.array([TOLERANCE[k] for k in inputs])
+    names = LOCAL + ARM_LOCAL if arm else LOCAL
+    local = [n for n in names if n in model.shape_names]  # none on a model without local changes
+    nx, nl, n5 = len(FREE), len(local), len(INPUTS)
     x = fit_phenotype(sur, target)
     p = np.r_[x, np.zeros(nl)]
     lo = np.r_[np.zeros(nx), -np.ones(nl)]
@@ -270,21 +330,25 @@ def fit_body(model: Any, sur: dict, sex: str, target: dict[str, float], max_eval
 
     def evaluate(pp: NDArray) -> tuple[NDArray, Any]:
         phen = {**phenotype(sex, pp[:nx]), **dict(zip(local, pp[nx:].tolist()))}
-        meas = body_measurements(model, phen, surface=False)[0]
-        return np.array([meas[k] for k in INPUTS]), meas
+        meas = body_measurements(model, phen, surface=False, arm=arm)[0]
+        return np.array([meas[k] for k in inputs]), meas
 
     m, out = evaluate(p)
     n_eval = 1
     start = m - t
-    jac = np.zeros((len(INPUTS), nx + nl))
-    jac[:, :nx] = _surrogate_jacobian(sur, x)
-    if nl and "local_jacobian" not in sur:  # once per surrogate (sex), at the mid phenotype
+    jac = np.zeros((len(inputs), nx + nl))
+    jac[:n5, :nx] = _surrogate_jacobian(sur, x)
+    key = "local_jacobian" if not arm else "arm_jacobian"
+    if (nl or arm) and key not in sur:  # once per surrogate (sex), at the mid phenotype
         x_mid = np.r_[np.full(nx, 0.5), np.zeros(nl)]
         m_mid = evaluate(x_mid)[0]
-        sur["local_jacobian"] = np.stack([(evaluate(x_mid + 0.25 * e)[0] - m_mid) / 0.25
-                                          for e in np.eye(nx + nl)[nx:]], 1)
-    if nl:
-        jac[:, nx:] = sur["local_jacobian"]
+        cols = range(0 if arm else nx, nx + nl)  # the outseam's phenotype columns too
+        sur[key] = np.stack([(evaluate(x_mid + 0.25 * np.eye(nx + nl)[c])[0] - m_mid) / 0.25 for c in cols], 1)
+    if arm:
+        jac[n5:, :nx] = sur[key][n5:, :nx]
+        jac[:, nx:] = sur[key][:, nx:]
+    elif nl:
+        jac[:, nx:] = sur[key]
     prior = np.r_[np.zeros(nx), np.full(nl, 1.0 / local_sd ** 2)]
 
     def cost(pp: NDArray, mm: NDArray) -> float:
@@ -316,7 +380,7 @@ def fit_body(model: Any, sur: dict, sex: str, target: dict[str, float], max_eval
     with torch.no_grad():
         body = model(model.shape_from_dict(phen), model.zero_pose())
     meas, verts, joints = out, body.vertices[0].double().numpy(), body.joints[0].double().numpy()
-    lc = np.zeros(len(LOCAL))
-    lc[[LOCAL.index(n) for n in local]] = p[nx:]
+    lc = np.zeros(len(names))
+    lc[[names.index(n) for n in local]] = p[nx:]
     return BodyFit(p[:nx].copy(), lc, meas, start, m - t, verts, joints, n_eval,
                    bool(np.all(np.abs(m - t) <= tol)))

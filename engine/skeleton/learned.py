@@ -60,7 +60,7 @@ from numpy.typing import NDArray
 
 from ..errors import InputError, ModelError
 from ..paths import resources_dir
-from .ansur import INPUTS, ansur_named
+from .ansur import ARM_INPUTS, INPUTS, ansur_named, arm_polyline_mm
 from .shape import HEIGHTS, QUANTITIES, SHIFTS, ansur_points, bony_heights_mm, measure_bony, stretch_skeleton
 
 #: components of the skeleton shape vector: log factors of :data:`QUANTITIES`, then the
@@ -113,7 +113,17 @@ FEATURES = (("stature",) + tuple(f"height_{n}" for n in _HEIGHTS) + tuple(f"brea
 BODY = INPUTS
 #: the core features (:func:`core_features`): the body's measurements, its sex (Anny's gender
 #: parameter: 0 male, 1 female) and the measurements times it (a slope per sex)
-CORE = tuple(f"body_{k}" for k in BODY) + ("female",) + tuple(f"female_x_body_{k}" for k in BODY)
+def core_names(body: Sequence[str]) -> tuple[str, ...]:
+    """The core feature names of the body measurements ``body``: each measurement, the sex,
+    each measurement times the sex."""
+    return tuple(f"body_{k}" for k in body) + ("female",) + tuple(f"female_x_body_{k}" for k in body)
+
+
+CORE = core_names(BODY)
+#: the core features of a model trained on bodies fitted to the sleeve outseam too
+#: (:data:`engine.skeleton.ansur.ARM_INPUTS`: ``intus train skeleton --option arm=true``); the
+#: placement measures a body's outseam on its skin landmarks (:func:`engine.skeleton.ansur.arm_polyline_mm`)
+CORE_ARM = core_names(ARM_INPUTS)
 
 
 def measurements(skeleton: Any, floor_mm: float | None = None) -> NDArray[np.float64]:
@@ -269,13 +279,17 @@ def _model_jacobian(m0: NDArray) -> NDArray[np.float64]:
     return j
 
 
-def core_features(body: Mapping[str, float]) -> NDArray[np.float64]:
-    """The :data:`CORE` features of a body's measurements ``body`` (:data:`BODY` names, mm and
-    kg, plus ``"female"``: Anny's gender parameter, 0 male .. 1 female)."""
-    missing = [k for k in BODY + ("female",) if k not in body or not np.isfinite(float(body[k]))]
+def core_features(body: Mapping[str, float], names: Sequence[str] = CORE) -> NDArray[np.float64]:
+    """The core features ``names`` (default :data:`CORE`; :func:`core_names` of some
+    measurements) of a body's measurements ``body`` (ANSUR names, mm and kg, plus
+    ``"female"``: Anny's gender parameter, 0 male .. 1 female)."""
+    keys = tuple(n[len("body_"):] for n in names if n.startswith("body_"))
+    if tuple(names) != core_names(keys):
+        raise ModelError(f"unknown core features {', '.join(names)}")
+    missing = [k for k in keys + ("female",) if k not in body or not np.isfinite(float(body[k]))]
     if missing:
         raise InputError(f"the body's measurements lack {', '.join(missing)}")
-    m = np.array([float(body[k]) for k in BODY])
+    m = np.array([float(body[k]) for k in keys])
     f = float(body["female"])
     return np.r_[m, f, f * m]
 
@@ -405,7 +419,8 @@ class LearnedSkeleton:
                     raise ModelError("this learned skeleton needs the body's measurements (stature, weight, "
                                      "girths, sex)")
                 return self.surface.predict(x)
-            rows = core_features(body) if isinstance(body, Mapping) else np.asarray(body, float)
+            rows = (core_features(body, self.features[:self.n_core]) if isinstance(body, Mapping)
+                    else np.asarray(body, float))
             core = np.broadcast_to(rows, (len(xa), self.n_core))
         surf = self.features[self.n_core:]
         if xa.shape[1] == len(FEATURES) and surf != FEATURES:  # a model of fewer surface features
@@ -467,7 +482,7 @@ class LearnedSkeleton:
         feats = tuple(str(f) for f in z[prefix + "features"])
         n_core = int(z[prefix + "n_core"])
         arrays = {k: np.asarray(z[prefix + k], float) for k in _ARRAYS}
-        if (feats[:n_core] != CORE[:n_core] or not set(feats[n_core:]) <= set(FEATURES)
+        if (feats[:n_core] not in (CORE[:n_core], CORE_ARM) or not set(feats[n_core:]) <= set(FEATURES)
                 or arrays["coef"].shape != (len(feats), len(TARGETS)) or arrays["basis"].shape[1:] != (len(VECTOR),)):
             raise ModelError(f"{p} was trained for other features: regenerate it with 'intus train skeleton'")
         return cls(**arrays, features=feats, n_core=n_core)
@@ -488,8 +503,10 @@ def learned_skeleton(rules: Any, vertices_mm: Any, landmarks_mm: Mapping[str, An
     basis (:meth:`LearnedSkeleton.clip`), the rule skeleton ``rules`` changed by it
     (``skeleton.shape_vector`` set; the floor, where ``rules`` lacks it, is the body's lowest
     vertex). ``body``: the body's own measurements and sex (:func:`body_measurements`), which
-    the model's core features read; without them the model of the surface features alone
-    predicts (a little less accurately: README).
+    the model's core features read (the sleeve outseam of a model trained with the arm is
+    taken on the skin landmarks when ``body`` lacks it); without them, or when one cannot be
+    taken on this body, the model of the surface features alone predicts (a little less
+    accurately: README).
 
     ``shifts`` (:data:`SHIFT_MODES`): what becomes of the vector's vertical shifts, which match
     ANSUR's bony heights by moving sub-skeletons against each other (the feet stretched
@@ -509,6 +526,11 @@ def learned_skeleton(rules: Any, vertices_mm: Any, landmarks_mm: Mapping[str, An
         from dataclasses import replace
 
         rules = replace(rules, floor_mm=float(np.asarray(vertices_mm, float)[:, 2].min()))
+    if body is not None and "sleeveoutseam" not in body:  # what a model trained with the arm reads
+        body = {**body, "sleeveoutseam": arm_polyline_mm(landmarks_mm)}
+    if body is not None and mdl.n_core and not all(np.isfinite(float(body.get(n[len("body_"):], np.nan)))
+                                                   for n in mdl.features[:mdl.n_core] if n.startswith("body_")):
+        body = None  # a measurement the model reads cannot be taken on this body: the surface model
     m = mdl.predict(body_features(vertices_mm, landmarks_mm, rules), body)
     # the whole vector is fitted and clipped (the lengths and breadths do not depend on the
     # shifts, but the PCA basis couples them)
@@ -590,10 +612,11 @@ def cross_validate(x: NDArray, truth: NDArray, alphas: Sequence[float], folds: i
             "predicted_mm": pred}
 
 
-def _regressor(x: NDArray, truth: NDArray, alpha: Any, n_core: int = 0, scale: Any = 1.0) -> LearnedSkeleton:
+def _regressor(x: NDArray, truth: NDArray, alpha: Any, n_core: int = 0, scale: Any = 1.0,
+               core: Sequence[str] = CORE) -> LearnedSkeleton:
     """The ridge part alone (no shape space: a zero-length PCA basis): features ``x`` (the
-    first ``n_core`` core), strength ``alpha`` and surface-feature scale ``scale`` (scalars or
-    per target)."""
+    first ``n_core`` core, named by ``core``), strength ``alpha`` and surface-feature scale
+    ``scale`` (scalars or per target)."""
     t = truth.shape[1]
     alphas = np.broadcast_to(np.asarray(alpha, float), (t,))
     scales = np.broadcast_to(np.asarray(scale, float), (t,))
@@ -609,7 +632,7 @@ def _regressor(x: NDArray, truth: NDArray, alpha: Any, n_core: int = 0, scale: A
         coef[np.ix_(keep, cols)] = k * w[keep][:, None]
         icpt[cols] = i
     d = len(VECTOR)
-    core = CORE[:n_core] + tuple(f"core_{j}" for j in range(len(CORE), n_core))  # other core columns: benchmarks
+    core = tuple(core[:n_core]) + tuple(f"core_{j}" for j in range(len(core), n_core))  # other core columns: benchmarks
     surf = FEATURES if x.shape[1] == n_core + len(FEATURES) else tuple(f"surface_{j}" for j in range(x.shape[1] - n_core))
     names = core + surf
     return LearnedSkeleton(x_mean, x_sd, coef, icpt, np.zeros(d), np.zeros((0, d)), np.zeros(0), alphas.copy(),
@@ -617,12 +640,12 @@ def _regressor(x: NDArray, truth: NDArray, alpha: Any, n_core: int = 0, scale: A
 
 
 def _fit(x: NDArray, truth: NDArray, v: NDArray, alpha: Any, keep: float = 0.9999, n_core: int = 0,
-         scale: Any = 1.0, surface: LearnedSkeleton | None = None) -> LearnedSkeleton:
+         scale: Any = 1.0, surface: LearnedSkeleton | None = None, core: Sequence[str] = CORE) -> LearnedSkeleton:
     """The learned skeleton of training features ``x`` (the first ``n_core`` core), bony
     measurements ``truth`` and fitted shape vectors ``v``: the ridge with strengths ``alpha``
     and surface scales ``scale`` (per target), the vectors' PCA, and ``surface`` (the model for
     bodies without measurements)."""
-    reg = _regressor(x, truth, alpha, n_core, scale)
+    reg = _regressor(x, truth, alpha, n_core, scale, core)
     v_mean, basis, _ = pca(v, keep)
     z = (v - v_mean) @ basis.T
     return LearnedSkeleton(reg.x_mean, reg.x_sd, reg.coef, reg.intercept, v_mean, basis, z.std(0) + 1e-12, reg.alpha,

@@ -18,8 +18,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from ..errors import InputError
-from .learned import (BODY, CORE, FEATURES, MODEL_PATH, TARGETS, VECTOR, _fit, _folds, body_features, core_features,
-                      cross_validate, fit_vector, learned_model, measurements, pca)
+from .learned import (CORE, CORE_ARM, FEATURES, MODEL_PATH, TARGETS, VECTOR, _fit, _folds, body_features,
+                      core_features, cross_validate, fit_vector, learned_model, measurements, pca)
 
 
 @dataclass
@@ -69,26 +69,27 @@ def _training_chunk(job: tuple) -> bytes:
     returned as plain arrays (:meth:`TrainingSet.to_bytes`: NPZ, nothing pickled)."""
     from ..body.model import cpu_fit_mode
 
-    rows, samples, degree, seed, cache, threads, body_cache, bodies_only = job
+    rows, samples, degree, seed, cache, threads, body_cache, bodies_only, arm = job
     with cpu_fit_mode(threads):
-        ts = training_set(rows, samples, degree, seed, cache=cache, body_cache=body_cache, bodies_only=bodies_only)
+        ts = training_set(rows, samples, degree, seed, cache=cache, body_cache=body_cache, bodies_only=bodies_only,
+                          arm=arm)
     return ts.to_bytes()
 
 
 #: what a cached body fit depends on besides the subject (see :func:`training_set`)
-def _body_key(samples: int, degree: int, seed: int) -> str:
-    from .ansur import AGE_YEARS, FREE, LOCAL, TOLERANCE
+def _body_key(samples: int, degree: int, seed: int, arm: bool = False) -> str:
+    from .ansur import AGE_YEARS, FREE, fit_setting
 
-    return repr((FREE, LOCAL, TOLERANCE, AGE_YEARS, samples, degree, seed))
+    return repr((FREE, *fit_setting(arm), AGE_YEARS, samples, degree, seed))
 
 
-def body_cache_dir(cache: Path, samples: int, degree: int, seed: int) -> Path:
+def body_cache_dir(cache: Path, samples: int, degree: int, seed: int, arm: bool = False) -> Path:
     """Where the training subjects' body fits are cached (one NPZ per subject id): a folder per
     body-fit setting (:func:`_body_key`'s digest in its name), so that fits of other settings
     stay where they are."""
     import hashlib
 
-    digest = hashlib.sha1(_body_key(samples, degree, seed).encode()).hexdigest()[:8]
+    digest = hashlib.sha1(_body_key(samples, degree, seed, arm).encode()).hexdigest()[:8]
     return Path(cache) / f"train_bodies_n{samples}_d{degree}_s{seed}_{digest}"
 
 
@@ -125,7 +126,7 @@ def _save_body(f: Path, key: str, b: Any) -> None:
 def training_set(rows: Sequence[dict], samples: int = 256, degree: int = 3, seed: int = 0,
                  progress: Any = None, cancel: Any = None, model: Any = None,
                  cache: Path | None = None, workers: int = 1, threads: int = 1,
-                 body_cache: Path | None = None, bodies_only: bool = False) -> TrainingSet:
+                 body_cache: Path | None = None, bodies_only: bool = False, arm: bool = False) -> TrainingSet:
     """Pairs (body, skeleton) for ANSUR subjects ``rows``: each body fitted to the outside
     measurements (:func:`engine.skeleton.ansur.fit_body`: surrogate start, then exact steps on
     the real body with Anny's girth changes), the rule skeleton placed in it, its features
@@ -139,14 +140,16 @@ def training_set(rows: Sequence[dict], samples: int = 256, degree: int = 3, seed
     contiguous chunks run in their own processes (``threads`` torch threads each); the result
     is the same as with one (each subject's fit depends on that subject only), but progress
     is reported per chunk and cancelling waits for the running chunks. ``bodies_only`` (with a
-    ``body_cache``) only fits and caches the bodies: the pairs it returns have ids only."""
+    ``body_cache``) only fits and caches the bodies: the pairs it returns have ids only.
+    ``arm``: the bodies are fitted to the sleeve outseam too (:data:`engine.skeleton.ansur.ARM_INPUTS`)."""
     from ..jobs import no_progress
-    from .ansur import INPUTS, ansur_inputs, ansur_targets, fit_body, fit_model, surrogate
+    from .ansur import ansur_inputs, ansur_targets, fit_body, fit_inputs, fit_model, surrogate
     from .landmarks import anny_landmarks
     from .placement import generic_skeleton, place_skeleton
 
     prog = progress or no_progress()
-    mdl = model or fit_model()
+    mdl = model or fit_model(arm)
+    inputs = fit_inputs(arm)
     lms = anny_landmarks()
     g = generic_skeleton()
     sexes = sorted({r["sex"] for r in rows})
@@ -161,7 +164,7 @@ def training_set(rows: Sequence[dict], samples: int = 256, degree: int = 3, seed
         from concurrent.futures import ProcessPoolExecutor
 
         bounds = np.linspace(0, len(rows), workers + 1).round().astype(int)
-        jobs = [(list(rows[a:b]), samples, degree, seed, cache, threads, body_cache, bodies_only)
+        jobs = [(list(rows[a:b]), samples, degree, seed, cache, threads, body_cache, bodies_only, arm)
                 for a, b in zip(bounds[:-1], bounds[1:])]
         parts = []
         with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as ex:
@@ -172,17 +175,17 @@ def training_set(rows: Sequence[dict], samples: int = 256, degree: int = 3, seed
                 if cancel is not None:
                     cancel.raise_if_cancelled()
         return TrainingSet.concatenate(parts)
-    key = _body_key(samples, degree, seed)
+    key = _body_key(samples, degree, seed, arm)
     cols: dict[str, list] = {f: [] for f in TrainingSet.FIELDS}
     t0 = time.perf_counter()
     for i, r in enumerate(rows):
         if cancel is not None:
             cancel.raise_if_cancelled()
-        target = ansur_inputs(r)
+        target = ansur_inputs(r, inputs)
         f_body = None if body_cache is None else Path(body_cache) / f"{int(r['id'])}_{r['sex']}.npz"
         body = None if f_body is None else _cached_body(mdl, f_body, key, r["sex"])
         if body is None:
-            body = fit_body(mdl, surs[r["sex"]], r["sex"], target)
+            body = fit_body(mdl, surs[r["sex"]], r["sex"], target, arm=arm)
             if f_body is not None:
                 _save_body(f_body, key, body)
         if bodies_only:
@@ -194,16 +197,16 @@ def training_set(rows: Sequence[dict], samples: int = 256, degree: int = 3, seed
         t = ansur_targets(r)
         fit = fit_vector(sk, t)
         for name, val in (("ids", r["id"]), ("sex", r["sex"]), ("x", body_features(verts, lms.as_dict(verts), sk)),
-                          ("v", fit.v), ("truth", t), ("inputs", [target[k] for k in INPUTS]),
+                          ("v", fit.v), ("truth", t), ("inputs", [target[k] for k in inputs]),
                           ("m_rules", measurements(sk)), ("m_fit", fit.measurements_mm),
                           ("fit_residual_mm", fit.residual_mm),
                           ("body_residual", body.residual)):
             cols[name].append(val)
         prog(0.3 + 0.65 * (i + 1) / len(rows), f"subject {i + 1}/{len(rows)} ({time.perf_counter() - t0:.0f} s)")
     n_t, n_v = len(TARGETS), len(VECTOR)
-    empty = {"x": (0, len(FEATURES)), "v": (0, n_v), "truth": (0, n_t), "inputs": (0, len(INPUTS)),
+    empty = {"x": (0, len(FEATURES)), "v": (0, n_v), "truth": (0, n_t), "inputs": (0, len(inputs)),
              "m_rules": (0, n_t), "m_fit": (0, n_t), "fit_residual_mm": (0, n_t),
-             "body_residual": (0, len(INPUTS))}
+             "body_residual": (0, len(inputs))}
     return TrainingSet(*(np.array(cols[f]) if (cols[f] and len(cols[f]) == len(cols["ids"])) or f not in empty else np.zeros(empty[f])
                          for f in TrainingSet.FIELDS))
 
@@ -225,10 +228,15 @@ SCALES = (0.0, 0.03, 0.1, 0.3, 1.0)
 
 
 def core_rows(ts: TrainingSet) -> NDArray[np.float64]:
-    """The :data:`CORE` features of the training subjects' fitted bodies: their measurements
-    (the outside inputs plus the body fit's residuals: what the body itself measures) and sex."""
-    meas = ts.inputs + ts.body_residual
-    return np.array([core_features({**dict(zip(BODY, m)), "female": float(sx == "F")}) for m, sx in zip(meas, ts.sex)])
+    """The core features (:data:`CORE`, or :data:`CORE_ARM` for bodies fitted to the outseam
+    too) of the training subjects' fitted bodies: their measurements (the outside inputs plus
+    the body fit's residuals: what the body itself measures) and sex."""
+    from .ansur import ARM_INPUTS, fit_inputs
+
+    arm = ts.inputs.shape[1] == len(ARM_INPUTS)
+    core, meas = (CORE_ARM if arm else CORE), ts.inputs + ts.body_residual
+    return np.array([core_features({**dict(zip(fit_inputs(arm), m)), "female": float(sx == "F")}, core)
+                     for m, sx in zip(meas, ts.sex)])
 
 
 def linear_baseline_cv(ts: TrainingSet, folds: int, seed: int) -> NDArray[np.float64]:
@@ -245,7 +253,7 @@ def linear_baseline_cv(ts: TrainingSet, folds: int, seed: int) -> NDArray[np.flo
 def train_skeleton(out: str | Path | None = None, data: str | Path | None = None, subjects: int | None = None,
                    seed: int = 0, threads: int = 1, samples: int = 256, degree: int = 3, folds: int = 5,
                    progress: Any = None, cancel: Any = None, model: Any = None, workers: int = 2,
-                   cached_only: bool = False, bodies_only: bool = False) -> dict[str, Any]:
+                   cached_only: bool = False, bodies_only: bool = False, arm: bool = False) -> dict[str, Any]:
     """Train the learned skeleton (see the module docstring) on the even-id half of ANSUR II
     (``subjects`` of them drawn with ``seed``, sexes in proportion; None, the default: all
     3,030) and write
@@ -262,11 +270,14 @@ def train_skeleton(out: str | Path | None = None, data: str | Path | None = None
     so that the body fits cached by a stopped run are a random sample of them;
     ``cached_only`` trains on those only (the subjects whose body fit is cached);
     ``bodies_only`` only fits and caches the bodies (nothing is trained or written; returns
-    ``{"bodies": n}``). Returns the metrics."""
+    ``{"bodies": n}``). ``arm``: the bodies are fitted to the sleeve outseam too
+    (:data:`engine.skeleton.ansur.ARM_INPUTS`, their own cache) and the model's core features
+    are :data:`CORE_ARM` (the placement measures the outseam on the body's skin landmarks).
+    Returns the metrics."""
     from ..body.model import cpu_fit_mode
     from ..jobs import no_progress
     from ..paths import cache_dir
-    from .ansur import INPUTS, TOLERANCE, load_ansur, split
+    from .ansur import TOLERANCE, fit_inputs, load_ansur, split
 
     t0 = time.perf_counter()
     prog = progress or no_progress()
@@ -278,7 +289,7 @@ def train_skeleton(out: str | Path | None = None, data: str | Path | None = None
         train = [train[i] for i in pick]
     train = [train[i] for i in np.random.default_rng(seed + 1).permutation(len(train))]
     cache = cache_dir() / "ansur"
-    bodies = body_cache_dir(cache, samples, degree, seed) if model is None else None
+    bodies = body_cache_dir(cache, samples, degree, seed, bool(arm)) if model is None else None
     if cached_only:
         have = {f.name for f in bodies.glob("*.npz")} if bodies is not None and bodies.is_dir() else set()
         train = [r for r in train if f"{int(r['id'])}_{r['sex']}.npz" in have]
@@ -286,15 +297,16 @@ def train_skeleton(out: str | Path | None = None, data: str | Path | None = None
         raise InputError(f"{len(train)} training subjects are too few for {folds}-fold cross-validation")
     with cpu_fit_mode(threads):
         ts = training_set(train, samples, degree, seed, prog.sub(0.0, 0.9), cancel, model, cache, int(workers),
-                          threads, bodies, bool(bodies_only) and bodies is not None)
+                          threads, bodies, bool(bodies_only) and bodies is not None, bool(arm))
     if bodies_only:
         prog(1.0, f"{len(ts.ids)} body fits cached in {bodies}")
         return {"bodies": int(len(ts.ids)), "cache": str(bodies)}
-    save_training_set(ts, cache / f"training_set_n{len(ts.ids)}_s{seed}.npz")
+    save_training_set(ts, cache / f"training_{'arm_' if arm else ''}set_n{len(ts.ids)}_s{seed}.npz")
     x_core = core_rows(ts)
-    cv = cross_validate(np.c_[x_core, ts.x], ts.truth, ALPHAS, folds, seed, len(CORE), SCALES)
+    core, inputs = (CORE_ARM if arm else CORE), fit_inputs(bool(arm))
+    cv = cross_validate(np.c_[x_core, ts.x], ts.truth, ALPHAS, folds, seed, len(core), SCALES)
     cv_s = cross_validate(ts.x, ts.truth, ALPHAS, folds, seed)
-    final = _fit(np.c_[x_core, ts.x], ts.truth, ts.v, cv["alpha"], n_core=len(CORE), scale=cv["scale"],
+    final = _fit(np.c_[x_core, ts.x], ts.truth, ts.v, cv["alpha"], n_core=len(core), scale=cv["scale"], core=core,
                  surface=_fit(ts.x, ts.truth, ts.v, cv_s["alpha"]))
     m_rules = ts.m_rules
     _, _, ratio = pca(ts.v)
@@ -308,7 +320,7 @@ def train_skeleton(out: str | Path | None = None, data: str | Path | None = None
         "surrogate_degree": degree, "folds": folds, "alpha": dict(zip(TARGETS, map(float, cv["alpha"]))),
         "surface_scale": dict(zip(TARGETS, map(float, cv["scale"]))),
         "surface_only_alpha": dict(zip(TARGETS, map(float, cv_s["alpha"]))),
-        "core_features": list(CORE), "quantities": tq,
+        "core_features": list(core), "body_fit_inputs": list(inputs), "quantities": tq,
         "features": list(FEATURES), "vector": list(VECTOR), "pca_components": int(final.basis.shape[0]),
         "pca_explained": [float(r) for r in ratio],
         "cv_mae_mm": dict(zip(tq, map(float, cv["mae"]))),
@@ -320,9 +332,9 @@ def train_skeleton(out: str | Path | None = None, data: str | Path | None = None
         "cv_note": "learned CV errors: the held-out folds' predicted bony measurements (a placed skeleton "
                    "measures them to the vector fit's residual)",
         "vector_fit_max_residual_mm": float(np.abs(ts.fit_residual_mm).max()),
-        "body_fit_mean_abs_residual": dict(zip(INPUTS, map(float, np.nanmean(np.abs(ts.body_residual), 0)))),
+        "body_fit_mean_abs_residual": dict(zip(inputs, map(float, np.nanmean(np.abs(ts.body_residual), 0)))),
         "body_fit_within_tolerance": float(np.mean(np.all(np.abs(ts.body_residual)
-                                                          <= np.array([TOLERANCE[k] for k in INPUTS]), 1))),
+                                                          <= np.array([TOLERANCE[k] for k in inputs]), 1))),
         "mae_by_alpha": cv["mae_by_alpha"], "seconds": round(time.perf_counter() - t0, 1),
     }
     prog(0.95, "writing the model")
@@ -365,9 +377,13 @@ def model_card(m: Mapping[str, Any]) -> str:
                                  f"half in an order shuffled with seed {m['seed'] + 1}: a random sample"
                                  if m.get("cached_only") else f"; drawn with seed {m['seed']}") + ").", "",
         "**Inputs at training**: each subject's Anny body fitted to stature, weight, chest, waist and buttock "
-        f"circumference only (phenotype by least squares on a degree-{m['surrogate_degree']} polynomial surrogate "
+        + ("circumference and the sleeve outseam (the skin's acromion -> lateral epicondyle -> radial styloid) "
+           if "sleeveoutseam" in m.get("body_fit_inputs", ()) else "circumference only ")
+        + f"(phenotype by least squares on a degree-{m['surrogate_degree']} polynomial surrogate "
         f"of Anny's measurements, {m['surrogate_samples']} Sobol samples per sex, then Gauss-Newton steps on the "
-        "real Anny body with its bust, waist, hip, thigh, upper-arm and calf changes; mean absolute residuals "
+        "real Anny body with its bust, waist, hip, thigh, upper-arm and calf changes"
+        + (" and its upper-arm and forearm length changes" if "sleeveoutseam" in m.get("body_fit_inputs", ()) else "")
+        + "; mean absolute residuals "
         + ", ".join(f"{k} {v:.1f}" for k, v in m.get("body_fit_mean_abs_residual", {}).items())
         + f" mm (weight kg); {100 * m.get('body_fit_within_tolerance', float('nan')):.0f} % of the bodies within "
         "tolerance on all five); the vector per subject is fitted (Gauss-Newton with a prior) so that the "

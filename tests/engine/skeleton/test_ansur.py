@@ -42,6 +42,32 @@ def test_body_fit_reaches_the_measurements_of_a_known_body(model, tmp_path, sex,
     np.testing.assert_allclose([again[k] for k in INPUTS], [fit.measurements[k] for k in INPUTS], atol=1e-6)
 
 
+def test_body_fit_with_the_arm_reaches_a_known_bodys_outseam(tmp_path):
+    """``arm=True``: a body whose arms were lengthened (Anny's arm-length changes) and whose
+    girths were changed is recovered to the six measurements, the sleeve outseam (the skin
+    polyline acromion -> lateral epicondyle -> radial styloid) among them; the arm-length
+    changes are what lengthens the arm, not the stature."""
+    from intus.engine.skeleton.ansur import ARM_INPUTS, ARM_LOCAL, arm_polyline_mm, skin_arm_mm
+
+    arm_model = fit_model(arm=True)
+    phen = {**phenotype("M", [0.5, 0.4, 0.5, 0.5]), **dict(zip(LOCAL, [0.2, -0.2, 0.1, 0.3, 0.2, 0.1])),
+            **dict(zip(ARM_LOCAL, [0.6, 0.5]))}
+    target, verts, _ = body_measurements(arm_model, phen, arm=True)
+    assert target["sleeveoutseam"] == pytest.approx(skin_arm_mm(verts))
+    assert arm_polyline_mm(anny_landmarks().as_dict(verts)) == pytest.approx(target["sleeveoutseam"])
+    plain = body_measurements(arm_model, {k: v for k, v in phen.items() if k not in ARM_LOCAL}, arm=True)[0]
+    assert target["sleeveoutseam"] - plain["sleeveoutseam"] > 50.0  # the changes lengthen the arm...
+    assert abs(target["stature"] - plain["stature"]) < 1.0  # ...and nothing else of these
+    sur = surrogate(arm_model, "M", 24, 1, tmp_path, degree=2)
+    fit = fit_body(arm_model, sur, "M", target, max_evaluations=16, arm=True)
+    tol = np.array([TOLERANCE[k] for k in ARM_INPUTS])
+    assert abs(fit.start_residual[-1]) > 30.0  # the surrogate start has the phenotype's arm
+    assert fit.converged and np.all(np.abs(fit.residual) <= tol), fit.residual
+    assert fit.local.shape == (len(LOCAL) + len(ARM_LOCAL),) and np.all(fit.local[-2:] > 0.2)
+    again = body_measurements(arm_model, fit.phenotype("M"), surface=False, arm=True)[0]
+    assert again["sleeveoutseam"] == pytest.approx(fit.measurements["sleeveoutseam"], abs=1e-6)
+
+
 def test_band_tape_of_a_cylinder_is_its_circumference():
     t = np.linspace(0, 2 * np.pi, 200, endpoint=False)
     ring = lambda z, r, x0=0.0: np.c_[x0 + r * np.cos(t), r * np.sin(t), np.full_like(t, z)]  # noqa: E731

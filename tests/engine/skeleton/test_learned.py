@@ -167,14 +167,23 @@ def test_the_model_reads_the_bodys_measurements_and_falls_back_to_the_surface(an
     assert meas["female"] == pytest.approx(0.8)
     assert meas["stature"] == pytest.approx(float(np.ptp(v[:, 2])), rel=0.01)
     assert 30.0 < meas["weightkg"] < 150.0 and 500.0 < meas["waistcircumference"] < 1500.0
+    from intus.engine.skeleton.ansur import arm_polyline_mm
+    from intus.engine.skeleton.learned import CORE_ARM
+
     mdl = learned_model()
-    assert mdl.features[:mdl.n_core] == CORE
+    assert mdl.features[:mdl.n_core] in (CORE, CORE_ARM)
+    meas = {**meas, "sleeveoutseam": arm_polyline_mm(lms.as_dict(v))}  # what build_rig's placement adds
     x = body_features(v, lms.as_dict(v), rules)
     np.testing.assert_allclose(mdl.predict(x), mdl.surface.predict(x))
     heavier = mdl.predict(x, {**meas, "weightkg": meas["weightkg"] + 15.0})
     assert np.abs(heavier - mdl.predict(x, meas)).max() > 0.5  # the body's weight is read
     with pytest.raises(InputError):
         core_features({k: meas[k] for k in ("stature", "weightkg")})
+    # a model trained on bodies fitted to the sleeve outseam too reads it as a core feature
+    row = core_features(meas, CORE_ARM)
+    assert len(row) == len(CORE_ARM) == len(CORE) + 2 and row[len(CORE) // 2] == pytest.approx(meas["sleeveoutseam"])
+    with pytest.raises(InputError):
+        core_features({k: x for k, x in meas.items() if k != "sleeveoutseam"}, CORE_ARM)
 
 
 def test_clipping_keeps_vectors_inside_the_shape_space_and_moves_the_others_to_its_edge():
@@ -216,6 +225,31 @@ def test_trained_regressor_beats_the_rules_in_cross_validation(tmp_path, anny):
     assert "even subject ids" in card and "17-58" in card
 
 
+def test_training_with_the_arm_gives_a_model_that_reads_the_bodys_outseam(tmp_path, anny, body):
+    """``arm=True``: bodies fitted to the sleeve outseam too, a model whose core features are
+    CORE_ARM; placed with it, the body's outseam is read (a longer one changes the arm bones;
+    eight plain-Anny subjects, whose fit cannot lengthen the arm, teach little more than that)."""
+    from intus.engine.skeleton.ansur import arm_polyline_mm
+    from intus.engine.skeleton.learned import CORE_ARM, body_measurements
+
+    m = train_skeleton(out=tmp_path, subjects=8, samples=16, degree=2, folds=2, seed=2, model=anny, arm=True)
+    assert m["body_fit_inputs"][-1] == "sleeveoutseam" and m["core_features"] == list(CORE_ARM)
+    mdl = LearnedSkeleton.load(tmp_path / "learned_skeleton.npz")
+    assert mdl.features[:mdl.n_core] == CORE_ARM
+    assert "sleeve outseam" in (tmp_path / "MODEL_CARD.md").read_text()
+    v, rules = body
+    lms = anny_landmarks()
+    meas = body_measurements(anny, anny.shape_from_dict({"gender": 0.8, "height": 0.6, "weight": 0.4,
+                                                         "muscle": 0.5, "age": 0.8}))
+    arm = arm_polyline_mm(lms.as_dict(v))
+    sk = learned_skeleton(rules, v, lms.as_dict(v), mdl, body=meas)  # the outseam from the skin landmarks
+    same = learned_skeleton(rules, v, lms.as_dict(v), mdl, body={**meas, "sleeveoutseam": arm})
+    np.testing.assert_allclose(sk.shape_vector, same.shape_vector)
+    longer = learned_skeleton(rules, v, lms.as_dict(v), mdl, body={**meas, "sleeveoutseam": arm + 40.0})
+    up = measurements(longer)[2:4] - measurements(sk)[2:4]  # humerus, forearm
+    assert np.abs(up).sum() > 0.5, up
+
+
 def test_training_chunk_returns_plain_arrays_and_reuses_cached_body_fits(tmp_path):
     """The worker's share of the training set comes back as NPZ bytes (read without pickle);
     a second run reads each subject's body fit from the cache (one Anny evaluation instead of
@@ -229,7 +263,7 @@ def test_training_chunk_returns_plain_arrays_and_reuses_cached_body_fits(tmp_pat
     train, _ = split(load_ansur())
     rows = [train[0], next(r for r in train if r["sex"] != train[0]["sex"])]
     bodies = body_cache_dir(tmp_path, 16, 2, 0)
-    job = (rows, 16, 2, 0, tmp_path, 1, bodies, False)
+    job = (rows, 16, 2, 0, tmp_path, 1, bodies, False, False)
     blob = _training_chunk(job)
     assert isinstance(blob, bytes)
     with np.load(io.BytesIO(blob), allow_pickle=False) as z:  # plain arrays: no object arrays anywhere
