@@ -27,13 +27,30 @@ energy, minimised by L-BFGS (torch, CPU, float64, deterministic) in rounds::
   (``stitch_sigma_mm``);
 * ``E_sym``: left and right groups keep the same scale (``sym_sigma``);
 * ``E_prior``: towards the learned skeleton (no change): ``prior_rotation_rad``,
-  ``prior_translation_mm``, ``prior_log_scale``.
+  ``prior_translation_mm``, ``prior_log_scale`` (``prior_log_scale_groups`` per group).
+
+**The bone region** (``bone_region``: R_B of :mod:`.region`, the bone image above a low
+threshold): M_B is only the brightest X % of the bone image and leaves out most of the long
+bones' shafts (on the phantoms the tibial shaft but for the line where the fibula overlaps
+it, the forearms, the hands), so that a bone slid along its axis or shrunk keeps M_B
+covered: on M_B alone a tibia's known displacement and scale (the refinement test's) was
+recovered by 5-75 % on three phantoms, its scale hardly at all on one. Given R_B, E_cover
+pulls the bones towards the uncovered pixels of R_B (it holds M_B) and E_out samples R_B's
+distance transform with the firmer ``w_out_region``: the bones' outlines are fitted to the
+whole bone the image shows (the same three phantoms: 64-90 % of the displacement recovered,
+the scale within a tenth of its error; on 8 posed phantoms, seed 1313, the chain's inputs
+the same: 3-D landmarks 15.4 -> 14.2 mm, in plane 9.0 -> 7.1 mm, the knee's 11-13 -> 6-7 mm).
+The chain (:mod:`plugins.osso`) gives it; the metrics stay those of M_B.
 
 A round (the assignment of uncovered pixels fixed) ends when L-BFGS converges or after
-``lbfgs_iterations``; the refinement stops (converged) when the share of M_B the projection
-leaves uncovered has not fallen by ``tol_cover`` (or ``tol_cover_rel`` of itself) for
-``patience`` rounds, or after
-``max_rounds``, and keeps the parameters of the round that covered most of M_B.
+``lbfgs_iterations``; the refinement stops (converged) when the objective -- the energy at
+a round's start with that configuration's own assignment -- has not fallen by
+``tol_energy`` (or ``tol_energy_rel`` of itself) for ``patience`` rounds, or after
+``max_rounds``, and keeps the parameters of the round with the lowest objective. A round
+that raised the objective (its assignment went stale as the bones moved) is undone: the
+next starts from the best configuration with half the L-BFGS iterations. (It used to judge
+by the share of M_B uncovered, which a round may raise on its way to a better fit: on one
+phantom the refinement stopped after its first round with nothing moved.)
 :func:`refine_skeleton` returns the moved bones and joints.
 
 **The forearms' depth** (:func:`forearm_depth`, ``RefineOptions.forearm_depth_weight``): the
@@ -92,6 +109,9 @@ class RefineOptions:
     #: the distance of an uncovered pixel counted in units of this (mm): the cover term's scale
     cover_noise_mm: float = 3.0
     w_out: float = 0.05
+    #: E_out's weight when a bone region R_B is given (its distance transform then; R_B holds
+    #: nearly all of the bones' projection, so the bones may be held to it firmly)
+    w_out_region: float = 0.5
     out_sigma_mm: float = 4.0
     w_skin: float = 0.5
     skin_sigma_mm: float = 5.0
@@ -102,14 +122,20 @@ class RefineOptions:
     prior_rotation_rad: float = 0.08
     prior_translation_mm: float = 30.0
     prior_log_scale: float = 0.06
+    #: ``prior_log_scale`` of particular groups (the head: its skull's outline is clear in the
+    #: image, but a head turned about the body axis -- which no in-plane move undoes -- made
+    #: the group grow to cover its jaw and neck, by up to 19 %: skull top 20 mm on 8 posed
+    #: phantoms, 13.5 mm with this; 14.7 mm fitted to M_B alone)
+    prior_log_scale_groups: Mapping[str, float] = field(default_factory=lambda: {"head": 0.015})
     #: the cover term per this area of uncovered mask (mm^2): its weight does not depend on the pixel size
     cover_area_mm2: float = 100.0
     max_rounds: int = 25
     lbfgs_iterations: int = 15
-    #: stop when the uncovered share of M_B has not fallen by ``tol_cover`` (absolute) or by
-    #: ``tol_cover_rel`` of itself, whichever is more, for ``patience`` rounds
-    tol_cover: float = 2e-4
-    tol_cover_rel: float = 0.02
+    #: stop when the objective (the energy at a round's start, with that configuration's own
+    #: assignment of uncovered pixels) has not fallen by ``tol_energy`` (absolute) or by
+    #: ``tol_energy_rel`` of itself, whichever is more, for ``patience`` rounds
+    tol_energy: float = 1e-3
+    tol_energy_rel: float = 0.01
     patience: int = 2
     #: a group's projection is rasterised again only when it moved by more than this (mm, at its rim)
     reraster_mm: float = 0.25
@@ -173,7 +199,8 @@ class RefineResult:
     energy after each round), ``terms`` (the final energy terms), ``rounds``, ``converged``,
     ``seconds``, ``uncovered`` (the share of M_B left uncovered after each round),
     ``forearms`` (:func:`forearm_depth`'s report per side), ``superficial``
-    (:func:`superficial_depth`'s report per group; empty when off)."""
+    (:func:`superficial_depth`'s report per group; empty when off), ``objective`` (the
+    objective at the start of each round: the stop rule's measure)."""
 
     bones: list[Mesh]
     joint_centres: dict[str, NDArray[np.float64]]
@@ -186,6 +213,7 @@ class RefineResult:
     uncovered: list[float] = field(default_factory=list)
     forearms: dict[str, dict[str, float]] = field(default_factory=dict)
     superficial: dict[str, dict[str, float]] = field(default_factory=dict)
+    objective: list[float] = field(default_factory=list)
 
     def metrics(self) -> dict[str, Any]:
         return {"rounds": self.rounds, "converged": self.converged, "seconds": self.seconds,
@@ -208,12 +236,13 @@ def _face_points(mesh: Mesh) -> NDArray[np.float64]:
 def refine_skeleton(bones: Sequence[Mesh], joint_centres: Mapping[str, Any], bone_mask: Any, geometry: Geometry,
                     skin_mask: Any = None, options: RefineOptions | None = None,
                     progress: Progress | None = None, cancel: CancelToken | None = None,
-                    skin_surface: Mesh | None = None) -> RefineResult:
+                    skin_surface: Mesh | None = None, bone_region: Any = None) -> RefineResult:
     """Refine posed ``bones`` (world LPS mm; BSM mesh names, see :mod:`.groups`) and their
     ``joint_centres`` (``{BSM joint: (3,) mm}``) to the bone mask ``bone_mask`` ``(ny, nx)`` on
     the DXA grid ``geometry``; ``skin_mask`` (M_S, same grid) keeps the bones inside the
     body; ``skin_surface`` (the fitted body's mesh, world LPS mm) is the skin of
-    ``RefineOptions.superficial_depth``. CPU, one torch thread, deterministic; 3-15 s
+    ``RefineOptions.superficial_depth``; ``bone_region`` (R_B of :mod:`.region`, same grid;
+    ``None``: M_B alone) is the mask the bones' outlines are fitted to (module docstring). CPU, one torch thread, deterministic; 3-15 s
     measured on 2 shared cores for the 106 BSM bones on a 2 mm DXA grid (see the module
     docstring)."""
     import torch
@@ -269,11 +298,15 @@ def refine_skeleton(bones: Sequence[Mesh], joint_centres: Mapping[str, Any], bon
             stitches.append((joint, gi.get(a, -1), gi.get(b, -1)))
     pairs = [(gi[a], gi[b]) for a, b in SYMMETRIC_PAIRS if a in gi and b in gi]
 
-    # mask pixel positions (world x, z) and distance maps (mm)
-    rows, cols = np.nonzero(mb)
+    # the mask the bones are fitted to: the bone region R_B where one is given (it holds M_B),
+    # else M_B; its pixel positions (world x, z) and distance maps (mm)
+    target = mb if bone_region is None else as_mask2d(bone_region, "bone region", shape) | mb
+    rows, cols = np.nonzero(target)
+    in_mb = mb[rows, cols]
     mpix = np.asarray(geometry.index_to_world(np.stack([cols, rows, np.zeros(len(rows))], 1)), float)
     m_xz = mpix[:, [0, 2]]
-    dt_mb = ndimage.distance_transform_edt(~mb, sampling=spacing_rc)
+    dt_mb = ndimage.distance_transform_edt(~target, sampling=spacing_rc)
+    w_out = opts.w_out if bone_region is None else opts.w_out_region
     dt_skin = None if ms is None or not ms.any() else ndimage.distance_transform_edt(~ms, sampling=spacing_rc)
 
     dt = torch.float64
@@ -290,6 +323,8 @@ def refine_skeleton(bones: Sequence[Mesh], joint_centres: Mapping[str, Any], bon
         radius = np.maximum(radius, 5.0)
         unit = torch.as_tensor(np.stack([1.0 / radius, np.ones(G), np.ones(G), 1.0 / radius], 1), dtype=dt)
         params = torch.zeros(G, 4, dtype=dt, requires_grad=True)  # (theta, tx, tz, log-scale) / unit
+        scale_sigma = torch.as_tensor([opts.prior_log_scale_groups.get(g, opts.prior_log_scale) for g in moving],
+                                      dtype=dt)
         # each group's vertex terms are its mean (a hand of 27 small bones weighs as a femur)
         v_weight = 1.0 / torch.bincount(VGt, minlength=G).to(dt)[VGt]
 
@@ -329,7 +364,7 @@ def refine_skeleton(bones: Sequence[Mesh], joint_centres: Mapping[str, Any], bon
                 terms["cover"] = prm.sum() * 0.0
             v = transform(V0t, VGt, prm)
             px = project(v, geometry)
-            terms["out"] = opts.w_out * (cauchy(sample_map(dt_mb_t, px) ** 2, opts.out_sigma_mm)
+            terms["out"] = w_out * (cauchy(sample_map(dt_mb_t, px) ** 2, opts.out_sigma_mm)
                                          * v_weight).sum() / opts.out_sigma_mm ** 2
             if dt_skin_t is not None:
                 terms["skin"] = opts.w_skin * (cauchy(sample_map(dt_skin_t, px) ** 2, opts.skin_sigma_mm)
@@ -340,7 +375,7 @@ def refine_skeleton(bones: Sequence[Mesh], joint_centres: Mapping[str, Any], bon
             terms["symmetry"] = opts.w_sym * ((prm[sym_a, 3] - prm[sym_b, 3]) ** 2).sum() / opts.sym_sigma ** 2
             terms["prior"] = ((prm[:, 0] / opts.prior_rotation_rad) ** 2
                               + (prm[:, 1] ** 2 + prm[:, 2] ** 2) / opts.prior_translation_mm ** 2
-                              + (prm[:, 3] / opts.prior_log_scale) ** 2).sum()
+                              + (prm[:, 3] / scale_sigma) ** 2).sum()
             return terms
 
         def current_meshes(prm: NDArray) -> list[Mesh]:
@@ -351,11 +386,13 @@ def refine_skeleton(bones: Sequence[Mesh], joint_centres: Mapping[str, Any], bon
         converged = False
         last_terms: dict[str, float] = {}
         rounds = 0
-        best: tuple[float, NDArray, dict[str, float]] | None = None  # (uncovered, params, terms)
+        objective: list[float] = []
+        best: tuple[float, NDArray, dict[str, float], NDArray] | None = None  # (objective, params, terms, raw)
         cache: dict[str, tuple[NDArray, NDArray]] = {}  # group -> (raw parameters, its projection)
         fixed_proj = projection_mask([m for i, m in enumerate(bones)
                                       if not any(i in members[g] for g in moving)], geometry, shape)
         stalled = 0
+        iterations, returned = opts.lbfgs_iterations, False
         for rounds in range(1, opts.max_rounds + 2):
             cancel.raise_if_cancelled()
             raw_np = params.detach().numpy().copy()
@@ -368,18 +405,7 @@ def refine_skeleton(bones: Sequence[Mesh], joint_centres: Mapping[str, Any], bon
                     cache[g] = (raw_np[k], projection_mask([meshes[i] for i in members[g]], geometry, shape))
                 proj |= cache[g][1]
             open_ = ~proj[rows, cols]
-            uncovered.append(float(open_.mean()))
-            if best is None or uncovered[-1] < best[0] - max(opts.tol_cover, opts.tol_cover_rel * best[0]):
-                best, stalled = (uncovered[-1], prm_np, dict(last_terms)), 0
-            else:
-                stalled += 1
-                if uncovered[-1] < best[0]:
-                    best = (uncovered[-1], prm_np, dict(last_terms))
-            if stalled >= opts.patience:
-                converged = True
-                break
-            if rounds > opts.max_rounds:
-                break
+            uncovered.append(float(open_[in_mb].mean()))
             with torch.no_grad():
                 dcur = transform(D0t, DGt, params * unit).numpy()
             tree = cKDTree(dcur[:, [0, 2]])
@@ -387,7 +413,33 @@ def refine_skeleton(bones: Sequence[Mesh], joint_centres: Mapping[str, Any], bon
             ok = np.isfinite(dist)
             cover_idx = torch.as_tensor(idx[ok], dtype=torch.long)
             cover_xz = torch.as_tensor(m_xz[open_][ok], dtype=dt)
-            opt = torch.optim.LBFGS([params], lr=1.0, max_iter=opts.lbfgs_iterations, tolerance_grad=1e-9,
+            # the objective at this configuration (its own assignment): what the stop rule and
+            # the choice of the returned round compare (the uncovered share is a poor judge: a
+            # round may cover less of M_B on its way to a better fit elsewhere)
+            with torch.no_grad():
+                now = {k: float(v) for k, v in energy(params, cover_idx, cover_xz).items()}
+            objective.append(float(sum(now.values())))
+            improved = best is None or objective[-1] < best[0] - max(opts.tol_energy, opts.tol_energy_rel * abs(best[0]))
+            if improved:
+                best, stalled = (objective[-1], prm_np, now, raw_np), 0
+            elif not returned:  # (the best round evaluated again after a return is no new round)
+                stalled += 1
+                if objective[-1] < best[0]:
+                    best = (objective[-1], prm_np, now, raw_np)
+            if stalled >= opts.patience:
+                converged = True
+                break
+            if rounds > opts.max_rounds:
+                break
+            if not improved and not returned and objective[-1] > best[0]:
+                # the round overshot (its assignment went stale as the bones moved): go back
+                # to the best configuration and take shorter L-BFGS rounds from there
+                with torch.no_grad():
+                    params.copy_(torch.as_tensor(best[3], dtype=dt))
+                iterations, returned = max(2, iterations // 2), True
+                continue
+            returned = False
+            opt = torch.optim.LBFGS([params], lr=1.0, max_iter=iterations, tolerance_grad=1e-9,
                                     tolerance_change=1e-12, history_size=20, line_search_fn="strong_wolfe")
 
             def closure() -> torch.Tensor:
@@ -413,7 +465,7 @@ def refine_skeleton(bones: Sequence[Mesh], joint_centres: Mapping[str, Any], bon
     joints = moved_joints(jc, transforms)
     progress(1.0, "skeleton refined to the bone mask")
     return RefineResult(out_bones, joints, transforms, history, last_terms, rounds, converged,
-                        time.monotonic() - t0, uncovered, forearms, superficial)
+                        time.monotonic() - t0, uncovered, forearms, superficial, objective)
 
 
 #: superficial bone sites: group stem -> (mesh stem, where on it, skin side, soft-tissue band

@@ -11,10 +11,11 @@ one (a DXA pair, a two-frame DICOM, a study folder). The chain (:func:`run_chain
    :func:`engine.skeleton.placement.place_skeleton`, learned by default, and the rig fit,
    refitted with the glenohumeral centres held where the scapulae at rest put them:
    :func:`plugins.skel.predictor.pinned_shoulder_fit`);
-4. with the setting ``refine`` (default on), the bones refined to M_B
-   (:func:`engine.osso.refine.refine_skeleton`: per bone group an in-plane rotation,
+4. with the setting ``refine`` (default on), the bones refined to the bone region R_B
+   (:func:`engine.osso.region.bone_region_mask`: the bone image above a low threshold; it
+   holds M_B) by :func:`engine.osso.refine.refine_skeleton`: per bone group an in-plane rotation,
    translation and scale; depth kept, but for the forearms, which turn out of the image
-   plane by the rise their foreshortening asks for: :func:`engine.osso.refine.forearm_depth`).
+   plane by the rise their foreshortening asks for: :func:`engine.osso.refine.forearm_depth`.
 
 Outputs: ``bone_meshes`` (refined, world LPS mm), ``joint_centres`` (``{BSM joint: (3,) mm}``),
 ``label_map`` (the agreement map -- green prediction only, orange bone mask only, white both --
@@ -104,6 +105,7 @@ def run_chain(dxa: DxaScan, refine: bool = True, skeleton: str = "learned", mode
     from intus.engine.osso.landmarks import bony_landmarks_mm, landmarks_2d
     from intus.engine.osso.metrics import agreement_labelmap, projection_mask, projection_metrics
     from intus.engine.osso.refine import refine_skeleton
+    from intus.engine.osso.region import bone_region_mask
     from intus.engine.segmentation.dxa import dxa_masks
     from intus.plugins.skel.predictor import SkelPredictor
 
@@ -132,10 +134,12 @@ def run_chain(dxa: DxaScan, refine: bool = True, skeleton: str = "learned", mode
     refined_bones, refined_joints = bones, joints
     if refine:
         t = time.monotonic()
+        region = bone_region_mask(dxa.bone.array[0], ms, mb)
         r = refine_skeleton(bones, joints, mb, dxa.geometry, ms, refine_options, progress.sub(0.7, 0.95), cancel,
-                            skin_surface=fit.mesh())
+                            skin_surface=fit.mesh(), bone_region=region)
         times["refine_s"] = time.monotonic() - t
         refined_bones, refined_joints, report = r.bones, r.joint_centres, r.metrics()
+        report["bone_region_px"] = int(region.sum())
     proj = projection_labelmap(refined_bones, dxa.geometry, shape)
     after = projection_metrics(proj.array[0] > 0, mb, spacing_rc)
     agree = agreement_labelmap(proj.array[0] > 0, mb, dxa.geometry, provenance={

@@ -7,23 +7,37 @@ import numpy as np
 import pytest
 
 from intus.engine.mesh import Mesh
-from intus.engine.osso.groups import GROUPS, grouped
+from intus.engine.osso.groups import GROUPS, STITCHES, grouped
 from intus.engine.osso.metrics import skeleton_metrics
 from intus.engine.osso.refine import GroupTransform, RefineOptions, refine_skeleton
 
 
+#: the phantoms (seed, sex) the displacement is undone on
+SUBJECTS = ((5, "M"), (11, "M"), (7, "F"))
+_PHANTOMS: dict = {}
+
+
+def make_phantom(seed, sex):
+    """A phantom (unposed, coarse MRI, 2 mm DXA) with its true bones on the DXA table, the
+    bone and skin masks OSSO's rule finds on its DXA, the true joint centres, the DXA grid
+    and the bone region R_B of its bone image (built once per test session)."""
+    if (seed, sex) not in _PHANTOMS:
+        from intus.engine.osso.region import bone_region_mask
+        from intus.engine.phantom.generate import PhantomSettings, simulate_phantom
+        from intus.engine.segmentation.dxa import dxa_masks
+
+        cfg = PhantomSettings(mri_spacing=(10.0, 10.0, 40.0), mri_supersample=(1, 1), dxa_pixel_mm=2.0)
+        ph = simulate_phantom(seed, 0, sex, settings=cfg)
+        lab = dxa_masks(ph.dxa).array[0]
+        joints = {k: np.asarray(v, float) for k, v in ph.skeleton["joints_mm"].items()}
+        region = bone_region_mask(ph.dxa.bone.array[0], lab >= 1, lab == 2)
+        _PHANTOMS[seed, sex] = (ph.dxa_tissues.bones, joints, lab == 2, lab >= 1, ph.dxa.geometry, region)
+    return _PHANTOMS[seed, sex]
+
+
 @pytest.fixture(scope="module")
 def phantom():
-    """A phantom (unposed, coarse MRI, 2 mm DXA) with its true bones on the DXA table, the
-    bone and skin masks OSSO's rule finds on its DXA, and the true joint centres."""
-    from intus.engine.phantom.generate import PhantomSettings, simulate_phantom
-    from intus.engine.segmentation.dxa import dxa_masks
-
-    cfg = PhantomSettings(mri_spacing=(10.0, 10.0, 40.0), mri_supersample=(1, 1), dxa_pixel_mm=2.0)
-    ph = simulate_phantom(5, 0, "M", settings=cfg)
-    lab = dxa_masks(ph.dxa).array[0]
-    joints = {k: np.asarray(v, float) for k, v in ph.skeleton["joints_mm"].items()}
-    return ph.dxa_tissues.bones, joints, lab == 2, lab >= 1, ph.dxa.geometry
+    return make_phantom(*SUBJECTS[0])
 
 
 #: (group, rotation deg, translation (x, z) mm, scale) of the perturbation, per case; the
@@ -55,32 +69,41 @@ def inplane_mm(a, b, idx):
     return float(np.linalg.norm((va - vb)[:, [0, 2]], axis=1).mean())
 
 
+@pytest.mark.parametrize("subject", SUBJECTS, ids=[f"{s}{x}" for s, x in SUBJECTS])
 @pytest.mark.parametrize("case", sorted(CASES))
-def test_the_refinement_undoes_a_known_in_plane_move_and_scale_of_a_bone_group(phantom, case):
-    bones, joints, mb, ms, geom = phantom
+def test_the_refinement_undoes_a_known_in_plane_move_and_scale_of_a_bone_group(subject, case):
+    bones, joints, mb, ms, geom, region = make_phantom(*subject)
     start, truth, members = perturbed(bones, CASES[case])
     before = skeleton_metrics(start, mb, geom)
     # no stitches: the joint centres given are the true ones, which the moved group's own
     # frame no longer has (a placed skeleton's joints move with its bones)
-    r = refine_skeleton(start, joints, mb, geom, ms, RefineOptions(w_stitch=0.0))
+    r = refine_skeleton(start, joints, mb, geom, ms, RefineOptions(w_stitch=0.0), bone_region=region)
     after = skeleton_metrics(r.bones, mb, geom)
     assert r.converged and r.rounds <= RefineOptions().max_rounds + 1
+    # the round kept is the one of the lowest objective (the stop rule's measure)
+    assert sum(r.terms.values()) == pytest.approx(min(r.objective), rel=1e-9)
     assert after["intersection_ratio"] > before["intersection_ratio"] + 0.5
     assert after["hd_px"] <= before["hd_px"]
     for g, _, _, s in CASES[case]:
         moved = inplane_mm(start, bones, members[g])
         left = inplane_mm(r.bones, bones, members[g])
-        print(f"{g}: {moved:.1f} mm displaced -> {left:.1f} mm after the refinement; "
-              f"scale {r.transforms[g].scale:.3f} (want {1 / s:.3f})")
-        # measured: femur 10.4 -> 2.1 mm; tibiae 8.0 -> 4.7 mm, scale 1.015 of 1.031 with the
-        # skeleton of anatomical heights (8.3 -> 3.5 mm and the scale within half before it;
-        # why the tibiae are recovered less well now is not analysed)
-        assert moved > 5.0 and left < 0.7 * moved
-        assert abs(r.transforms[g].scale - 1.0 / s) < 0.7 * abs(1.0 / s - 1.0)
-    # the groups that were not moved stay within a few mm of the truth
+        print(f"{subject} {g}: {moved:.1f} mm displaced -> {left:.1f} mm ({left / moved:.2f}) after the "
+              f"refinement; scale {r.transforms[g].scale:.3f} (want {1 / s:.3f}; error left "
+              f"{abs(r.transforms[g].scale - 1.0 / s) / abs(1.0 / s - 1.0):.2f}); {r.rounds} rounds")
+        # measured on the three phantoms at 1 and 2 torch threads (the phantoms differ a little):
+        # displacement left 0.15-0.21 (femur), 0.10-0.36 (tibiae); scale error left 0.20-0.29
+        # (femur), 0.01-0.10 (tibiae). Fitted to M_B alone (no bone region) the tibiae kept
+        # 0.25-0.95 of it and their scale 0.34-0.89 of its error: the tibial shaft is outside M_B
+        assert moved > 5.0 and left < 0.5 * moved
+        assert abs(r.transforms[g].scale - 1.0 / s) < 0.45 * abs(1.0 / s - 1.0)
+    # the groups that were not moved stay within a few mm of the truth; those next to a moved
+    # one (a foot below a tibia: no stitch holds it here) follow the pixels it uncovered a little
+    near = {b if a in truth else a for _, a, b in STITCHES if (a in truth) != (b in truth)}
     still = [k for k in GROUPS if k in members and k not in truth and not k.startswith("hand")]
     drift = {k: inplane_mm(r.bones, bones, members[k]) for k in still}
-    assert np.median(list(drift.values())) < 2.0 and max(drift.values()) < 8.0, drift
+    far = [v for k, v in drift.items() if k not in near]
+    assert np.median(list(drift.values())) < 2.0 and max(far) < 8.0, drift
+    assert max(drift.values()) < 12.0, drift  # measured up to 8.1 mm (a foot)
     # depth kept: each moved group's mean A-P position is unchanged
     for g in truth:
         y0 = np.concatenate([start[i].vertices for i in members[g]])[:, 1].mean()
@@ -93,8 +116,8 @@ def test_the_refinement_undoes_a_known_in_plane_move_and_scale_of_a_bone_group(p
 def test_the_refinement_with_stitches_keeps_a_consistent_skeleton_together(phantom):
     """The true skeleton (joints consistent with its bones) is already at the optimum of the
     data terms: the refinement moves it little and keeps the joints between its groups."""
-    bones, joints, mb, ms, geom = phantom
-    r = refine_skeleton(bones, joints, mb, geom, ms)
+    bones, joints, mb, ms, geom, region = phantom
+    r = refine_skeleton(bones, joints, mb, geom, ms, bone_region=region)
     members = grouped([m.name for m in bones])
     drift = {k: inplane_mm(r.bones, bones, members[k]) for k in members if not k.startswith("hand")}
     assert np.median(list(drift.values())) < 2.0, drift

@@ -58,6 +58,8 @@ def test_intus_predict_osso_writes_bones_joints_landmarks_projection_agreement_m
     assert m["intersection_ratio"] >= m["unrefined"]["intersection_ratio"]
     assert 0.0 < m["dice"] < 1.0 and m["hd_sym_px"] >= m["hd_px"] >= 0.0
     assert m["refinement"]["rounds"] >= 1 and m["body_fit_iou"] > 0.8
+    # the bones were fitted to the bone region, which holds M_B (the brightest part of the bone)
+    assert m["refinement"]["bone_region_px"] > m["bone_mask_px"]
     # DICOM-SEG on the DXA (the demo's DXA is DICOM) and the OpenSim model + motion
     assert (out / "projection.dcm").is_file()
     root = ET.parse(out / "osso.osim").getroot()
