@@ -355,7 +355,9 @@ def model_card(m: Mapping[str, Any]) -> str:
     return "\n".join([
         "# Learned skeleton (Intus): model card", "",
         "**What**: a ridge regressor from the body (core features: the body's own measurements - stature, "
-        "mass, chest, waist and buttock circumference as `engine.body.measure.measure_model` takes them - and its "
+        "mass, chest, waist and buttock circumference as `engine.body.measure.measure_model` takes them"
+        + (", and the sleeve outseam on the skin landmarks" if "sleeveoutseam" in m.get("body_fit_inputs", ()) else "")
+        + " - and its "
         "sex, with a slope per sex; beside them, at a scale chosen per target by cross-validation, features "
         "measured on the rest surface: stature, skin-landmark heights, lengths and breadths, trunk depths, torso "
         "and limb tapes, skin foot and hand lengths, and the rule-based skeleton's own bony measurements and "
