@@ -288,8 +288,8 @@ def main(argv: list[str] | None = None) -> int:
     print(f"ANSUR II: {len(rows)} subjects; regression trained on {len(train)} (even ids); "
           f"evaluated on {len(subset)} of the {len(test)} held out (odd ids; {n_m} M, {n_f} F)")
 
-    def design(rs: list[dict], extra: tuple[str, ...] = ()) -> np.ndarray:
-        x = np.array([[ansur_inputs(r, ins)[k] for k in ins] + [1.0 if r["sex"] == "F" else 0.0]
+    def design(rs: list[dict], extra: tuple[str, ...] = (), inputs: tuple[str, ...] = ins) -> np.ndarray:
+        x = np.array([[ansur_inputs(r, inputs)[k] for k in inputs] + [1.0 if r["sex"] == "F" else 0.0]
                       + [float(r[k]) for k in extra] for r in rs])
         return np.c_[np.ones(len(x)), x]
 
@@ -299,9 +299,7 @@ def main(argv: list[str] | None = None) -> int:
     y_train = all_truth(train)
     truth = all_truth(subset)
     pred_lin = design(subset) @ np.linalg.lstsq(design(train), y_train, rcond=None)[0]
-    five = lambda rs: np.c_[np.ones(len(rs)), [[ansur_inputs(r)[k] for k in INPUTS] + [float(r["sex"] == "F")]  # noqa: E731
-                                               for r in rs]]
-    pred_lin5 = five(subset) @ np.linalg.lstsq(five(train), y_train, rcond=None)[0]
+    pred_lin5 = design(subset, inputs=INPUTS) @ np.linalg.lstsq(design(train, inputs=INPUTS), y_train, rcond=None)[0]
     pred_lin_rich = design(subset, RICH) @ np.linalg.lstsq(design(train, RICH), y_train, rcond=None)[0]
     rich = None if args.arm else load_rich_model(Path(os.environ.get("RICH_DIR", cache_dir() / "ansur")), {r["id"]: r for r in train}, _fit, FEATURES)
 
@@ -386,9 +384,10 @@ def main(argv: list[str] | None = None) -> int:
     raw = np.array(res["praw"])
     print(f"{'regressor output':<25s}" + "".join(f"{v:11.1f}" for v in mae(raw)))
     sh = np.array(res["shifts"])
+    shift_stats = {k: {"mean": float(a), "sd": float(b), "p5": float(c), "p95": float(d)} for k, a, b, c, d in
+                   zip(SHIFTS, sh.mean(0), sh.std(0), np.percentile(sh, 5, 0), np.percentile(sh, 95, 0))}
     print("predicted height shifts (mm; mean / s.d. / 5th-95th percentile): " + ", ".join(
-        f"{k} {a:.1f} / {b:.1f} / {c:.1f}..{d:.1f}" for k, a, b, c, d in
-        zip(SHIFTS, sh.mean(0), sh.std(0), np.percentile(sh, 5, 0), np.percentile(sh, 95, 0))))
+        f"{k} {x['mean']:.1f} / {x['sd']:.1f} / {x['p5']:.1f}..{x['p95']:.1f}" for k, x in shift_stats.items()))
     print(f"{'ANSUR mean':<25s}" + "".join(f"{v:11.1f}" for v in truth.mean(0)))
     print(f"{'ANSUR s.d.':<25s}" + "".join(f"{v:11.1f}" for v in truth.std(0)))
     total = time.perf_counter() - t_start
@@ -421,8 +420,7 @@ def main(argv: list[str] | None = None) -> int:
         "regressor_output_mae_mm": dict(zip(names, map(float, mae(raw)))),
         "predicted_shifts_mm": {"what": "the vertical shifts of the vector fitted to the predicted measurements, before "
                                         "the default placement's bounds (learned-heights applies them as they are)",
-                                **{k: {"mean": float(a), "sd": float(b), "p5": float(c), "p95": float(d)} for k, a, b, c, d in
-                                   zip(SHIFTS, sh.mean(0), sh.std(0), np.percentile(sh, 5, 0), np.percentile(sh, 95, 0))}},
+                                **shift_stats},
         "shift_bounds_mm": {k: list(v) for k, v in SHIFT_BOUNDS_MM.items()},
         "body_fit_inputs": list(ins),
         "body_fit_mean_abs_residual": dict(zip(ins, map(float, np.nanmean(np.abs(fit_res), 0)))),

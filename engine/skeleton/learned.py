@@ -119,6 +119,11 @@ def core_names(body: Sequence[str]) -> tuple[str, ...]:
     return tuple(f"body_{k}" for k in body) + ("female",) + tuple(f"female_x_body_{k}" for k in body)
 
 
+def core_keys(names: Sequence[str]) -> tuple[str, ...]:
+    """The body measurements (ANSUR names) that core features ``names`` read."""
+    return tuple(n[len("body_"):] for n in names if n.startswith("body_"))
+
+
 CORE = core_names(BODY)
 #: the core features of a model trained on bodies fitted to the sleeve outseam too
 #: (:data:`engine.skeleton.ansur.ARM_INPUTS`: ``intus train skeleton --option arm=true``); the
@@ -283,7 +288,7 @@ def core_features(body: Mapping[str, float], names: Sequence[str] = CORE) -> NDA
     """The core features ``names`` (default :data:`CORE`; :func:`core_names` of some
     measurements) of a body's measurements ``body`` (ANSUR names, mm and kg, plus
     ``"female"``: Anny's gender parameter, 0 male .. 1 female)."""
-    keys = tuple(n[len("body_"):] for n in names if n.startswith("body_"))
+    keys = core_keys(names)
     if tuple(names) != core_names(keys):
         raise ModelError(f"unknown core features {', '.join(names)}")
     missing = [k for k in keys + ("female",) if k not in body or not np.isfinite(float(body[k]))]
@@ -528,8 +533,8 @@ def learned_skeleton(rules: Any, vertices_mm: Any, landmarks_mm: Mapping[str, An
         rules = replace(rules, floor_mm=float(np.asarray(vertices_mm, float)[:, 2].min()))
     if body is not None and "sleeveoutseam" not in body:  # what a model trained with the arm reads
         body = {**body, "sleeveoutseam": arm_polyline_mm(landmarks_mm)}
-    if body is not None and mdl.n_core and not all(np.isfinite(float(body.get(n[len("body_"):], np.nan)))
-                                                   for n in mdl.features[:mdl.n_core] if n.startswith("body_")):
+    if body is not None and mdl.n_core and not all(np.isfinite(float(body.get(k, np.nan)))
+                                                   for k in core_keys(mdl.features[:mdl.n_core])):
         body = None  # a measurement the model reads cannot be taken on this body: the surface model
     m = mdl.predict(body_features(vertices_mm, landmarks_mm, rules), body)
     # the whole vector is fitted and clipped (the lengths and breadths do not depend on the

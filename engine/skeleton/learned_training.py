@@ -352,11 +352,13 @@ def model_card(m: Mapping[str, Any]) -> str:
     """The model card (Markdown) of a training run's metrics."""
     q = m["quantities"]
     row = lambda name, d: f"| {name} | " + " | ".join(f"{d[k]:.1f}" for k in q) + " |"  # noqa: E731
+    arm = "sleeveoutseam" in m.get("body_fit_inputs", ())  # bodies fitted to the sleeve outseam too
+    n_in = "six" if arm else "five"
     return "\n".join([
         "# Learned skeleton (Intus): model card", "",
         "**What**: a ridge regressor from the body (core features: the body's own measurements - stature, "
         "mass, chest, waist and buttock circumference as `engine.body.measure.measure_model` takes them"
-        + (", and the sleeve outseam on the skin landmarks" if "sleeveoutseam" in m.get("body_fit_inputs", ()) else "")
+        + (", and the sleeve outseam on the skin landmarks" if arm else "")
         + " - and its "
         "sex, with a slope per sex; beside them, at a scale chosen per target by cross-validation, features "
         "measured on the rest surface: stature, skin-landmark heights, lengths and breadths, trunk depths, torso "
@@ -380,15 +382,15 @@ def model_card(m: Mapping[str, Any]) -> str:
                                  if m.get("cached_only") else f"; drawn with seed {m['seed']}") + ").", "",
         "**Inputs at training**: each subject's Anny body fitted to stature, weight, chest, waist and buttock "
         + ("circumference and the sleeve outseam (the skin's acromion -> lateral epicondyle -> radial styloid) "
-           if "sleeveoutseam" in m.get("body_fit_inputs", ()) else "circumference only ")
+           if arm else "circumference only ")
         + f"(phenotype by least squares on a degree-{m['surrogate_degree']} polynomial surrogate "
         f"of Anny's measurements, {m['surrogate_samples']} Sobol samples per sex, then Gauss-Newton steps on the "
         "real Anny body with its bust, waist, hip, thigh, upper-arm and calf changes"
-        + (" and its upper-arm and forearm length changes" if "sleeveoutseam" in m.get("body_fit_inputs", ()) else "")
+        + (" and its upper-arm and forearm length changes" if arm else "")
         + "; mean absolute residuals "
         + ", ".join(f"{k} {v:.1f}" for k, v in m.get("body_fit_mean_abs_residual", {}).items())
         + f" mm (weight kg); {100 * m.get('body_fit_within_tolerance', float('nan')):.0f} % of the bodies within "
-        "tolerance on all five); the vector per subject is fitted (Gauss-Newton with a prior) so that the "
+        f"tolerance on all {n_in}); the vector per subject is fitted (Gauss-Newton with a prior) so that the "
         "skeleton's bony measurements and landmark heights equal ANSUR's palpated ones "
         f"(largest residual {m['vector_fit_max_residual_mm']:.2f} mm).", "",
         f"**Metrics** ({m['folds']}-fold cross-validation on the training subjects, MAE mm; the learned rows "
@@ -400,17 +402,22 @@ def model_card(m: Mapping[str, Any]) -> str:
             m["cv_surface_only_mae_mm"]),
         row("rule-based placement", m["rules_mae_mm"]),
         row("linear regression from the inputs + sex (CV)", m["linear_regression_cv_mae_mm"]), "",
-        "Held-out figures (odd ids): `benchmarks/ansur_bones.py` -> `benchmarks/results/ansur_bones.json`.", "",
+        "Held-out figures (odd ids): `benchmarks/ansur_bones.py"
+        + (" --arm` -> `benchmarks/results/ansur_bones_arm.json`." if arm else "` -> `benchmarks/results/ansur_bones.json`."),
+        "",
         "**Limits**: adults 17-58 of the US Army (fit, young, few very old or obese people); Anny bodies fitted to "
-        "five outside measurements, so the model can carry no more than they say (it ties the regression from "
+        f"{n_in} outside measurements, so the model can carry no more than they say (it ties the regression from "
         "them); the learned part changes four bone lengths, two breadths and four vertical offsets only (joint "
         "positions elsewhere, bone cross-sections and the spine follow the rules); bony landmarks and heights are "
         "measured in ANSUR's standing posture (`engine.skeleton.shape.ansur_points`); the shifts (feet height, "
         "femur over tibia, ilium height, shoulder girdle) are small beside the rule skeleton now (means within "
         "10 mm) but the knee shift moves the femur against the tibia, which anatomy allows by a few millimetres "
-        "of joint space only, hence the default's bounds; the arm bones follow ANSUR's arm lengths, longer than "
-        "the Anny bodies' arms of the same stature, so the hand bones reach beyond the body's hands (README); "
-        "vectors are clipped "
+        "of joint space only, hence the default's bounds; "
+        + ("the outseam is the skin's (acromion to the skin's radial styloid), ANSUR's tape ends short of the bony "
+           "arm, so the hand bones still reach ~23 mm (held-out mean) beyond the skin's styloid (README); " if arm else
+           "the arm bones follow ANSUR's arm lengths, longer than the Anny bodies' arms of the same stature, so the "
+           "hand bones reach beyond the body's hands (README); ")
+        + "vectors are clipped "
         "to 3 training s.d. per PCA component; children or bodies far from the training range get the clipped "
         "correction.", "",
     ])
